@@ -170,11 +170,36 @@ def _drop_late_io_reports() -> None:
     threading.excepthook = hook
 
 
+def _checkpointer():
+    """An orbax Checkpointer for host arrays, run by the calling process alone.
+
+    Under ``jax.distributed`` only process 0 writes (``cpgevo.multihost``); by
+    default orbax would wait in barriers for every process, so the calling
+    process is made orbax's only active process and its primary host.
+    """
+    import jax
+    import orbax.checkpoint as ocp
+
+    me = jax.process_index()
+    if jax.process_count() == 1:
+        mp = ocp.options.MultiprocessingOptions()
+    else:
+        mp = ocp.options.MultiprocessingOptions(
+            primary_host=me,
+            active_processes={me},
+            barrier_sync_key_prefix=f"cpgevo-p{me}",
+        )
+    return ocp.Checkpointer(
+        ocp.StandardCheckpointHandler(multiprocessing_options=mp),
+        multiprocessing_options=mp,
+    )
+
+
 def _orbax_save(path: Path, tree: Mapping[str, np.ndarray]) -> None:
     import orbax.checkpoint as ocp
 
     _drop_closed_loop_noise()
-    ckptr = ocp.Checkpointer(ocp.StandardCheckpointHandler())
+    ckptr = _checkpointer()
     try:
         with _quiet_orbax():
             ckptr.save(path, args=ocp.args.StandardSave(dict(tree)))
@@ -197,7 +222,7 @@ def _orbax_restore(path: Path, spec: Mapping[str, list]) -> dict[str, np.ndarray
         k: jax.ShapeDtypeStruct(tuple(shape), np.dtype(dtype))
         for k, (shape, dtype) in spec.items()
     }
-    ckptr = ocp.Checkpointer(ocp.StandardCheckpointHandler())
+    ckptr = _checkpointer()
     try:
         with _quiet_orbax():
             out = ckptr.restore(path, args=ocp.args.StandardRestore(like))

@@ -207,6 +207,34 @@ def _add_devices(p):
     )
 
 
+def _add_distributed(p):
+    g = p.add_argument_group(
+        "several processes (one per host, jax.distributed; docs/scaling.md)"
+    )
+    g.add_argument(
+        "--coordinator",
+        metavar="HOST:PORT",
+        help="process 0's address and a free port; every process names the same",
+    )
+    g.add_argument("--num-processes", type=int, metavar="P", help="how many (P)")
+    g.add_argument("--process-id", type=int, metavar="I", help="this one, 0 .. P-1")
+    g.add_argument(
+        "--distributed",
+        action="store_true",
+        help="join with the cluster's own settings (Slurm, Open MPI; "
+        "JAX_COORDINATOR_ADDRESS)",
+    )
+
+
+def _join(args) -> None:
+    """``jax.distributed.initialize`` when asked, before any JAX computation."""
+    given = (args.coordinator, args.num_processes, args.process_id)
+    if args.distributed or any(x is not None for x in given):
+        from cpgevo import multihost
+
+        multihost.initialize(args.coordinator, args.num_processes, args.process_id)
+
+
 def _add_evolve(sub):
     p = _evo_parser(
         sub,
@@ -247,6 +275,7 @@ def _add_evolve(sub):
         help="print the resulting config as TOML and exit",
     )
     _add_devices(p)
+    _add_distributed(p)
     _add_progress(p)
 
 
@@ -280,7 +309,7 @@ def _cmd_evolve(args):
         "runs", f"evolve-{cfg.preset}-seed{cfg.evolution.seed}"
     )
     result = evolution.evolve(cfg, out, progress=not args.no_progress, log=_log)
-    if result.status == "finished":
+    if result.status == "finished" and evolution.multihost.is_primary():
         print(evolution.describe(out))
     return result.exit_code
 
@@ -315,6 +344,7 @@ def _add_resume(sub):
         help="accept a changed field, e.g. run.log_every (repeatable; default: none)",
     )
     _add_devices(p)
+    _add_distributed(p)
     _add_progress(p)
 
 
@@ -331,7 +361,7 @@ def _cmd_resume(args):
         progress=not args.no_progress,
         log=_log,
     )
-    if result.status == "finished":
+    if result.status == "finished" and evolution.multihost.is_primary():
         print(evolution.describe(args.dir))
     return result.exit_code
 
@@ -354,6 +384,7 @@ def _add_sweep(sub):
         "--out", metavar="DIR", help="sweep folder (default: runs/sweep-<file stem>)"
     )
     _add_devices(p)
+    _add_distributed(p)
     _add_progress(p)
 
 
@@ -366,7 +397,7 @@ def _cmd_sweep(args):
         sweep = dataclasses.replace(sweep, base=base)
     out = args.out or os.path.join("runs", f"sweep-{Path(args.config).stem}")
     result = evolution.run_sweep(sweep, out, progress=not args.no_progress, log=_log)
-    if result.status == "finished":
+    if result.status == "finished" and evolution.multihost.is_primary():
         print(evolution.describe(out))
     return result.exit_code
 
@@ -585,6 +616,8 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     try:
         setup_jax()
+        if hasattr(args, "distributed"):  # before the command touches JAX
+            _join(args)
         return _COMMANDS[args.command][1](args) or 0
     except (CpgevoError, FileNotFoundError) as err:
         if args.debug:

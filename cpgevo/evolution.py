@@ -37,13 +37,21 @@ Devices (``run.devices``, docs/scaling.md): the initial population, the ``k``
 children of a batched generation and the S members of a sweep are split over a
 1-D mesh of devices (``cpgevo.sharding``, padded to a multiple of the device
 count); the rest of the state is replicated. A ``k = 1`` run is one child per
-generation: it runs on the first device. The walks do not depend on the
+generation: it runs on one device. The walks do not depend on the
 device count; XLA:CPU rounds a few numbers of the replicated SSGA step and of
 Eq. (13)'s sum differently in a partitioned program (docs/scaling.md).
+
+Several processes (``jax.distributed``, one per host; ``cpgevo.multihost``):
+every process runs the same driver and the same programs; process 0 alone
+touches the run folder (lock, config, metrics, checkpoints, figures) and
+shares what it read, the others hold no files. A file step that fails on
+process 0, and a signal that reaches any process, stop all of them at the same
+point.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 import json
@@ -61,7 +69,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import cpgevo
-from cpgevo import checkpoint, config, sharding, ssga
+from cpgevo import checkpoint, config, multihost, sharding, ssga
 from cpgevo.errors import CheckpointError, ConfigError, MissingPathError
 
 CONFIG_FILE = "config.json"
@@ -208,16 +216,18 @@ def _initial_fn(cfg: config.RunConfig, evaluator: Evaluator, batched: bool):
             snap_terms=jnp.zeros((3, terms.shape[1]), jnp.float32),
         )
 
+    # The state comes out replicated (whole on every device and process).
+    out = sharding.replicated(mesh)
     if batched:
-        return jax.jit(sharding.sharded_batch(jax.vmap(init), mesh, (0, 1)))
-    return jax.jit(init)
+        init = sharding.sharded_batch(jax.vmap(init), mesh, (0, 1))
+    return jax.jit(init, out_shardings=out)
 
 
 def _chunk_mesh(cfg: config.RunConfig, batched: bool):
     """The devices a chunk runs on: one device for a k = 1 run (one child per
     generation cannot be split), else ``run.devices`` of them."""
     if not batched and cfg.evolution.children == 1:
-        return sharding.make_mesh(1)
+        return sharding.local_mesh()
     return sharding.make_mesh(cfg.run.devices)
 
 
@@ -281,7 +291,7 @@ def _chunk_fn(cfg: config.RunConfig, evaluator: Evaluator, batched: bool):
         chunk = sharding.sharded_batch(
             jax.vmap(chunk, in_axes=(0, 0, None)), mesh, (0, 1)
         )
-    return jax.jit(chunk)
+    return jax.jit(chunk, out_shardings=sharding.replicated(mesh))
 
 
 # --- state <-> checkpoint ------------------------------------------------------
@@ -447,6 +457,20 @@ class _Stopper:
                 "cpgevo: still checkpointing, please wait", file=sys.stderr, flush=True
             )
 
+    def adopt(self) -> int | None:
+        """The signal agreed by every process (``multihost.agree_signal``):
+        a process that got none itself stops too."""
+        agreed = multihost.agree_signal(self.signum)
+        if agreed is not None and self.signum is None:
+            self.signum = agreed
+            print(
+                f"\ncpgevo: another process got {signal.Signals(agreed).name}; "
+                "finishing the chunk and checkpointing...",
+                file=sys.stderr,
+                flush=True,
+            )
+        return agreed
+
     def __enter__(self):
         import threading
 
@@ -555,10 +579,14 @@ def evolve(
     run_dir = Path(run_dir)
     config.validate(cfg)
     sharding.resolve_devices(cfg.run.devices)  # a ConfigError before any file
-    _prepare_new(run_dir)
-    with checkpoint.RunLock(run_dir):
+    multihost.check_same("configs", config.to_dict(cfg))
+
+    def setup():
         _prepare_new(run_dir)  # again: another process may have started it
         _write_json(run_dir / CONFIG_FILE, _config_record("run", cfg))
+
+    multihost.on_primary(_prepare_new, run_dir)
+    with _primary_lock(run_dir, setup):
         members = [_Member(None, run_dir, cfg)]
         return _drive(
             run_dir, cfg, members, None, progress, until, evaluator, log, None
@@ -580,16 +608,19 @@ def run_sweep(
     for r in sweep.runs:
         config.validate_fitness_params(r.fitness_params, f"sweep.runs.{r.name}")
     sharding.resolve_devices(sweep.base.run.devices)
-    _prepare_new(out_dir)
-    with checkpoint.RunLock(out_dir):
+    record = _config_record(
+        "sweep", sweep.base, {"runs": [_sweep_run_dict(r) for r in sweep.runs]}
+    )
+    multihost.check_same("sweep configs", [record["config"], record["runs"]])
+
+    def setup():
         _prepare_new(out_dir)  # again: another process may have started it
-        record = _config_record(
-            "sweep",
-            sweep.base,
-            {"runs": [_sweep_run_dict(r) for r in sweep.runs]},
-        )
         _write_json(out_dir / CONFIG_FILE, record)
-        members = _sweep_members(out_dir, sweep)
+        _sweep_members(out_dir, sweep)
+
+    multihost.on_primary(_prepare_new, out_dir)
+    with _primary_lock(out_dir, setup):
+        members = _sweep_members(out_dir, sweep, write=False)
         return _drive(
             out_dir, sweep.base, members, sweep, progress, until, evaluator, log, None
         )
@@ -645,36 +676,51 @@ def resume(
         devices: a new ``run.devices`` (free to change: the numbers stay).
     """
     run_dir = Path(run_dir)
-    if not run_dir.is_dir():
-        raise MissingPathError(f"run folder not found: {run_dir}")
-    if not (run_dir / CONFIG_FILE).is_file():
-        raise MissingPathError(f"{run_dir} is not a run folder (no {CONFIG_FILE})")
-    record = _read_record(run_dir)
-    try:
-        stored = config.from_dict(record["config"])
-    except (KeyError, TypeError) as err:
-        raise CheckpointError(f"{run_dir / CONFIG_FILE} is malformed: {err}") from None
-    except ConfigError as err:
-        raise CheckpointError(
-            f"{run_dir / CONFIG_FILE} does not match this cpgevo's config: {err}"
-        ) from None
-    new = cfg if cfg is not None else stored
-    allow = list(allow_change)
-    if generations is not None:
-        new = config.with_overrides(new, **{"evolution.generations": generations})
-        allow.append("evolution.generations")
-    if devices is not None:
-        new = config.with_overrides(new, **{"run.devices": devices})
-    sharding.resolve_devices(new.run.devices)
-    with checkpoint.RunLock(run_dir):
+    multihost.check_same(
+        "resume arguments",
+        [
+            None if cfg is None else config.to_dict(cfg),
+            generations,
+            list(allow_change),
+            devices,
+        ],
+    )
+
+    def read() -> tuple[dict, config.RunConfig, config.RunConfig, list[str]]:
+        if not run_dir.is_dir():
+            raise MissingPathError(f"run folder not found: {run_dir}")
+        if not (run_dir / CONFIG_FILE).is_file():
+            raise MissingPathError(f"{run_dir} is not a run folder (no {CONFIG_FILE})")
+        record = _read_record(run_dir)
+        try:
+            stored = config.from_dict(record["config"])
+        except (KeyError, TypeError) as err:
+            raise CheckpointError(
+                f"{run_dir / CONFIG_FILE} is malformed: {err}"
+            ) from None
+        except ConfigError as err:
+            raise CheckpointError(
+                f"{run_dir / CONFIG_FILE} does not match this cpgevo's config: {err}"
+            ) from None
+        new = cfg if cfg is not None else stored
+        allow = list(allow_change)
+        if generations is not None:
+            new = config.with_overrides(new, **{"evolution.generations": generations})
+            allow.append("evolution.generations")
+        if devices is not None:
+            new = config.with_overrides(new, **{"run.devices": devices})
+        sharding.resolve_devices(new.run.devices)
+        return record, stored, new, allow
+
+    got = multihost.on_primary(read)
+
+    def prepare():
+        record, stored, new, allow = got
         _check_resume_config(run_dir, record, new, allow)
         sweep = None
         if record["kind"] == "sweep":
             sweep = config.sweep_from_dict(new, {"runs": record["runs"]})
-            members = _sweep_members(run_dir, sweep, write=False)
-        elif record["kind"] == "run":
-            members = [_Member(None, run_dir, new)]
-        else:
+        elif record["kind"] != "run":
             raise CheckpointError(
                 f"{run_dir} is a {record['kind']!r} folder; resume its sweep "
                 f"({record.get('sweep')}) instead"
@@ -712,10 +758,63 @@ def resume(
                 ),
             )
         if sweep is not None:
-            members = _sweep_members(run_dir, sweep)
+            _sweep_members(run_dir, sweep)  # rewrites the members' config.json
+        return {
+            "config": config.to_dict(new),
+            "runs": None if sweep is None else record["runs"],
+        }, restored
+
+    with _primary_lock(run_dir, prepare) as prepared:
+        plan, restored = _share_plan(prepared)
+        new = config.from_dict(plan["config"])
+        sweep = None
+        if plan["runs"] is not None:
+            sweep = config.sweep_from_dict(new, {"runs": plan["runs"]})
+            members = _sweep_members(run_dir, sweep, write=False)
+        else:
+            members = [_Member(None, run_dir, new)]
+        if restored is not None and multihost.count() > 1:
+            spec = _state_spec(new, None if sweep is None else len(sweep.runs))
+            gen, tree = restored
+            restored = (gen, multihost.broadcast_arrays(tree, spec))
         return _drive(
             run_dir, new, members, sweep, progress, until, evaluator, log, restored
         )
+
+
+@contextlib.contextmanager
+def _primary_lock(run_dir: Path, setup: Callable[[], Any]):
+    """Process 0 takes the run folder's lock and runs ``setup()`` under it;
+    yields its result (None on the other processes). Every process raises if
+    either failed on process 0 (``multihost.on_primary``)."""
+    lock = checkpoint.RunLock(run_dir)
+
+    def take():
+        lock.acquire()
+        try:
+            return setup()
+        except BaseException:
+            lock.release()
+            raise
+
+    try:
+        yield multihost.on_primary(take)
+    finally:
+        lock.release()  # a no-op where it was not taken
+
+
+def _share_plan(prepared):
+    """Process 0's resume plan (config, sweep runs, restored generation) on
+    every process; the restored arrays follow in ``broadcast_arrays``."""
+    if multihost.count() == 1:
+        return prepared
+    plan, restored = prepared if multihost.is_primary() else (None, None)
+    gen = None if restored is None else restored[0]
+    shared = multihost.broadcast_json({"plan": plan, "generation": gen})
+    if multihost.is_primary():
+        return plan, restored
+    gen = shared["generation"]
+    return shared["plan"], None if gen is None else (gen, None)
 
 
 def _drive(
@@ -729,6 +828,8 @@ def _drive(
     log: Callable[[str], None],
     restored: tuple[int, dict] | None,
 ) -> RunResult:
+    if not multihost.is_primary():  # process 0 reports for all
+        progress, log = False, _quiet
     # Signals are caught from here on, so a Ctrl-C during the initial batch
     # also ends in a checkpoint rather than a traceback.
     with _Stopper() as stopper:
@@ -744,6 +845,10 @@ def _drive(
             restored,
             stopper,
         )
+
+
+def _quiet(message: str) -> None:
+    pass
 
 
 def _drive_inner(
@@ -764,11 +869,11 @@ def _drive_inner(
     else:
         fparams = fitness_params(cfg.fitness_params)
 
-    def save(rs: RunState, gen: int, rate: float | None) -> None:
+    def save(tree: dict[str, np.ndarray], gen: int, rate: float | None) -> None:
         checkpoint.save(
             ckpt_dir,
             gen,
-            state_to_tree(rs),
+            tree,
             meta={"cpgevo_version": cpgevo.__version__},
             keep=keep,
         )
@@ -780,10 +885,19 @@ def _drive_inner(
         }
         _write_json(run_dir / STATUS_FILE, status)
 
-    t0 = time.perf_counter()
-    if restored is None:
+    def initial_files(tree):
         for m in members:
             (m.dir / METRICS_FILE).unlink(missing_ok=True)
+        _log_rows(members, tree_to_state(tree), None, names, batched, initial=True)
+        save(tree, 0, None)
+
+    def chunk_files(tree, metrics, gen, rate, checkpoint_now):
+        _log_rows(members, None, metrics, names, batched, log_every=cfg.run.log_every)
+        if checkpoint_now:
+            save(tree, gen, rate)
+
+    t0 = time.perf_counter()
+    if restored is None:
         if batched:
             keys = jnp.stack([jax.random.key(r.seed) for r in sweep.runs])
         else:
@@ -796,14 +910,16 @@ def _drive_inner(
         rs = _initial_fn(cfg, evaluator, batched)(
             *sharding.put_on((keys, fparams), init_mesh)
         )
-        gen = 0
-        _log_rows(members, rs, None, names, batched, initial=True)
-        save(rs, 0, None)
+        gen, tree = 0, state_to_tree(rs)
+        multihost.on_primary(initial_files, tree)
+        # From host arrays, so the chunk's devices need not be the initial's.
+        rs = tree_to_state(tree)
     else:
         gen, tree = restored
         rs = tree_to_state(tree)
-        for m in members:
-            truncate_metrics(m.dir / METRICS_FILE, gen)
+        multihost.on_primary(
+            lambda: [truncate_metrics(m.dir / METRICS_FILE, gen) for m in members]
+        )
 
     chunk = _chunk_fn(cfg, evaluator, batched)
     # Committed where the chunk runs (one device for k = 1), once per run.
@@ -812,32 +928,38 @@ def _drive_inner(
     bar = _progress(progress, total, gen)
     done_since, t_run, first_chunk = gen, time.perf_counter(), True
     every = cfg.run.checkpoint_every
-    while gen < stop_at and stopper.signum is None:
+    # Every decision below uses the signal all processes agreed on, never the
+    # local flag, so they all leave the loop after the same chunk.
+    signum = stopper.adopt()
+    while gen < stop_at and signum is None:
         rs, metrics = chunk(rs, fparams, jnp.int32(stop_at))
-        new_gen = int(np.asarray(rs.ga.generation).reshape(-1)[0])
-        _log_rows(members, rs, metrics, names, batched, log_every=cfg.run.log_every)
+        metrics = jax.tree.map(sharding.to_host, metrics)
+        tree = state_to_tree(rs)
+        new_gen = int(tree["generation"].reshape(-1)[0])
         if bar is not None:
             bar.update(new_gen - gen)
-            best = np.asarray(rs.ga.fitness).min(axis=-1)
-            bar.set_postfix(best=f"{float(np.min(best)):.4g}")
+            bar.set_postfix(best=f"{float(np.min(tree['fitness'])):.4g}")
         rate = (new_gen - done_since) / max(time.perf_counter() - t_run, 1e-9)
         if first_chunk:  # it includes the compile: measure speed from here on
             first_chunk, done_since, t_run = False, new_gen, time.perf_counter()
         crossed = new_gen // every > gen // every
         gen = new_gen
-        if crossed or gen >= stop_at or stopper.signum is not None:
-            save(rs, gen, rate)
+        signum = stopper.adopt()
+        now = crossed or gen >= stop_at or signum is not None
+        multihost.on_primary(chunk_files, tree, metrics, gen, rate, now)
+        if now and signum is None:  # a signal while that checkpoint was written
+            signum = stopper.adopt()  # stops here: nothing left to save
     if bar is not None:
         bar.close()
     status, exit_code = "finished", EXIT_OK
     if gen < total:
         status = "stopped"
-        if stopper.signum is not None:
+        if signum is not None:
             status = "interrupted"
-            exit_code = EXIT_SIGINT if stopper.signum == signal.SIGINT else EXIT_SIGTERM
+            exit_code = EXIT_SIGINT if signum == signal.SIGINT else EXIT_SIGTERM
     else:
-        _finish(run_dir, cfg, members, rs, sweep, names, log)
-    best = np.asarray(rs.ga.fitness).min(axis=-1)
+        multihost.on_primary(_finish, run_dir, cfg, members, tree, sweep, names, log)
+    best = tree["fitness"].min(axis=-1)
     best_out = best.tolist() if batched else float(best)
     elapsed = time.perf_counter() - t0
     if status == "finished":
@@ -904,13 +1026,13 @@ def _log_rows(members, rs, metrics, names, batched, initial=False, log_every=1):
                 ) from err
 
 
-def _finish(run_dir, cfg, members, rs, sweep, names, log) -> None:
-    """best.json, figures and (for a sweep) the summary."""
+def _finish(run_dir, cfg, members, tree, sweep, names, log) -> None:
+    """best.json, figures and (for a sweep) the summary, from the final state's
+    host arrays (``state_to_tree``)."""
     from cpgevo import genome
 
     snaps = snapshot_generations(cfg.evolution.generations)
     summary = []
-    tree = state_to_tree(rs)
     for i, m in enumerate(members):
         one = {k: v[i] for k, v in tree.items()} if sweep else tree
         fit = one["fitness"]

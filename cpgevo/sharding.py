@@ -23,7 +23,10 @@ device (see docs/scaling.md).
 Devices: ``resolve_devices(n)`` takes the first ``n`` of ``jax.devices()``
 (0 or None: all). Under ``jax.distributed.initialize`` (several processes, one
 per host) ``jax.devices()`` lists every process's devices, so the mesh spans
-the hosts and each process feeds the same replicated inputs.
+the hosts and each process feeds the same replicated inputs; ``n`` must then be
+a multiple of the process count and takes ``n / P`` devices of each process
+(every process runs every program, so each must own part of the mesh). Work
+that cannot be split runs on :func:`local_mesh`, one copy per process.
 """
 
 from __future__ import annotations
@@ -58,7 +61,21 @@ def resolve_devices(n: int | None = None) -> list:
             f"devices must be in [1, {len(devices)}] (the devices JAX sees: "
             f"{devices[0].platform} x {len(devices)}) or 0 for all, got {n}"
         )
-    return list(devices[:n])
+    procs = jax.process_count()
+    if procs == 1:
+        return list(devices[:n])
+    # Every process runs every program, so each must own part of the mesh:
+    # the first n / P devices of each process.
+    if n % procs:
+        raise ConfigError(
+            f"with {procs} processes, devices must be 0 (all) or a multiple of "
+            f"{procs} (the same number on each process), got {n}"
+        )
+    return [
+        d
+        for p in range(procs)
+        for d in [x for x in devices if x.process_index == p][: n // procs]
+    ]
 
 
 def make_mesh(n: int | None = None) -> Mesh:
@@ -73,6 +90,17 @@ def make_mesh(n: int | None = None) -> Mesh:
         (AXIS,),
         axis_types=(jax.sharding.AxisType.Auto,),
         devices=devices,
+    )
+
+
+def local_mesh() -> Mesh:
+    """A 1-device mesh on this process's first device: for work that cannot be
+    split (a k = 1 run). With several processes each runs its own copy."""
+    return jax.make_mesh(
+        (1,),
+        (AXIS,),
+        axis_types=(jax.sharding.AxisType.Auto,),
+        devices=jax.local_devices()[:1],
     )
 
 
@@ -170,8 +198,24 @@ def sharded_batch(
 
 
 def put_replicated(tree: Any, mesh: Mesh) -> Any:
-    """``tree`` committed to every device of ``mesh`` (host arrays welcome)."""
-    return jax.device_put(tree, replicated(mesh))
+    """``tree`` committed to every device of ``mesh`` (host arrays welcome).
+
+    With several processes the leaves go through host memory: JAX places a
+    host array on devices of other processes (checking it is the same on every
+    process), not an array already committed to a local device.
+    """
+    sharding = replicated(mesh)
+    if jax.process_count() == 1:
+        return jax.device_put(tree, sharding)
+
+    def put(x):
+        if jnp.issubdtype(getattr(x, "dtype", None), jax.dtypes.prng_key):
+            data = np.asarray(jax.random.key_data(x))
+            impl = jax.random.key_impl(x)
+            return jax.random.wrap_key_data(jax.device_put(data, sharding), impl=impl)
+        return jax.device_put(np.asarray(x), sharding)
+
+    return jax.tree.map(put, tree)
 
 
 def put_on(tree: Any, mesh: Mesh) -> Any:
