@@ -765,18 +765,11 @@ def resume(
         }, restored
 
     with _primary_lock(run_dir, prepare) as prepared:
-        plan, restored = _share_plan(prepared)
-        new = config.from_dict(plan["config"])
-        sweep = None
-        if plan["runs"] is not None:
-            sweep = config.sweep_from_dict(new, {"runs": plan["runs"]})
+        new, sweep, restored = _share_plan(prepared)
+        if sweep is not None:
             members = _sweep_members(run_dir, sweep, write=False)
         else:
             members = [_Member(None, run_dir, new)]
-        if restored is not None and multihost.count() > 1:
-            spec = _state_spec(new, None if sweep is None else len(sweep.runs))
-            gen, tree = restored
-            restored = (gen, multihost.broadcast_arrays(tree, spec))
         return _drive(
             run_dir, new, members, sweep, progress, until, evaluator, log, restored
         )
@@ -804,17 +797,23 @@ def _primary_lock(run_dir: Path, setup: Callable[[], Any]):
 
 
 def _share_plan(prepared):
-    """Process 0's resume plan (config, sweep runs, restored generation) on
-    every process; the restored arrays follow in ``broadcast_arrays``."""
-    if multihost.count() == 1:
-        return prepared
+    """Process 0's resume plan on every process: ``(config, sweep or None,
+    restored (generation, arrays) or None)``; with several processes the plan
+    goes as JSON and the arrays bit for bit (``multihost``)."""
     plan, restored = prepared if multihost.is_primary() else (None, None)
-    gen = None if restored is None else restored[0]
-    shared = multihost.broadcast_json({"plan": plan, "generation": gen})
-    if multihost.is_primary():
-        return plan, restored
-    gen = shared["generation"]
-    return shared["plan"], None if gen is None else (gen, None)
+    if multihost.count() > 1:
+        gen = None if restored is None else restored[0]
+        shared = multihost.broadcast_json({"plan": plan, "generation": gen})
+        plan, gen = shared["plan"], shared["generation"]
+    new = config.from_dict(plan["config"])
+    sweep = None
+    if plan["runs"] is not None:
+        sweep = config.sweep_from_dict(new, {"runs": plan["runs"]})
+    if multihost.count() > 1 and gen is not None:
+        spec = _state_spec(new, None if sweep is None else len(sweep.runs))
+        tree = None if restored is None else restored[1]
+        restored = (gen, multihost.broadcast_arrays(tree, spec))
+    return new, sweep, restored
 
 
 def _drive(

@@ -47,11 +47,6 @@ def count() -> int:
     return jax.process_count()
 
 
-def index() -> int:
-    """This process's index, 0 .. count() - 1."""
-    return jax.process_index()
-
-
 def is_primary() -> bool:
     """Whether this process does the run folder's file work (process 0)."""
     return jax.process_index() == 0

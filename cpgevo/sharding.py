@@ -84,7 +84,10 @@ def make_mesh(n: int | None = None) -> Mesh:
     The axis is ``AxisType.Auto``: shardings are hints that the SPMD
     partitioner propagates, so pure per-row code needs no change.
     """
-    devices = resolve_devices(n)
+    return _mesh(resolve_devices(n))
+
+
+def _mesh(devices: list) -> Mesh:
     return jax.make_mesh(
         (len(devices),),
         (AXIS,),
@@ -96,12 +99,7 @@ def make_mesh(n: int | None = None) -> Mesh:
 def local_mesh() -> Mesh:
     """A 1-device mesh on this process's first device: for work that cannot be
     split (a k = 1 run). With several processes each runs its own copy."""
-    return jax.make_mesh(
-        (1,),
-        (AXIS,),
-        axis_types=(jax.sharding.AxisType.Auto,),
-        devices=jax.local_devices()[:1],
-    )
+    return _mesh(jax.local_devices()[:1])
 
 
 def batch_sharding(mesh: Mesh, ndim: int = 1) -> NamedSharding:
