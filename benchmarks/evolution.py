@@ -29,7 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cpgevo import config, evolution, fitness, genome
+from cpgevo import config, evolution, fitness, genome, jaxcache
 
 
 def _median_time(fn, reps: int) -> float:
@@ -136,9 +136,7 @@ def main(argv=None) -> None:
     )
     p.add_argument("--full", action="store_true", help="also run the paper preset")
     args = p.parse_args(argv)
-    jax.config.update(
-        "jax_compilation_cache_dir", os.path.expanduser("~/.cache/cpgevo/jax")
-    )
+    jaxcache.setup()
 
     fc = config.preset("paper").fitness
     n_walk = fc.warmup_steps + fc.n_steps

@@ -28,9 +28,9 @@ import time
 
 import jax
 
-jax.config.update(
-    "jax_compilation_cache_dir", os.path.expanduser("~/.cache/cpgevo/jax")
-)
+from cpgevo import jaxcache
+
+jaxcache.setup()
 
 import jax.numpy as jnp  # noqa: E402
 import mujoco  # noqa: E402

@@ -157,7 +157,7 @@ def evaluate(genes, config=None, params=None, osc=None, robot=None,
       config, params, osc: ``cpgevo.fitness.FitnessConfig``,
         ``FitnessParams``, ``cpgevo.oscillator.OscillatorParams`` (defaults
         as in ``fitness.evaluate_population``); only their numbers are read.
-      robot: a ``cpgevo.robot.Robot`` (default ``assets/humanoid.xml``).
+      robot: a ``cpgevo.robot.Robot`` (default ``cpgevo/assets/humanoid.xml``).
       dtype: float dtype of the computation.
       diagnostics: a dict, or None; if a dict, ``"switch_margin"`` is set to
         ``[N]``, the smallest ``|z|`` of a descending swing foot when the

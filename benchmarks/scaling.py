@@ -29,9 +29,9 @@ from pathlib import Path
 
 import jax
 
-jax.config.update(
-    "jax_compilation_cache_dir", os.path.expanduser("~/.cache/cpgevo/jax")
-)
+from cpgevo import jaxcache
+
+jaxcache.setup()
 
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402

@@ -21,16 +21,10 @@ EXIT_USER_ERROR = 2
 
 
 def setup_jax() -> None:
-    """Persistent compilation cache outside the checkout (CPU compiles are slow)."""
-    import jax
+    """Persistent compilation cache outside the checkout (``cpgevo.jaxcache``)."""
+    from cpgevo import jaxcache
 
-    cache = os.environ.get(
-        "CPGEVO_JAX_CACHE",
-        os.path.join(os.path.expanduser("~"), ".cache", "cpgevo", "jax"),
-    )
-    if cache and cache.lower() != "off":
-        jax.config.update("jax_compilation_cache_dir", cache)
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+    jaxcache.setup()
 
 
 def load_genes_file(path: str):
@@ -65,6 +59,7 @@ def _add_simulate(sub):
         help="plot path (default runs/simulate.png)",
     )
 
+    _add_reading(p)
 
 def _cmd_simulate(args):
     import numpy as np
@@ -80,7 +75,7 @@ def _cmd_simulate(args):
     n_steps = max(int(round(args.seconds / oscillator.CONTROL_PERIOD_S)), 2)
     y, _ = oscillator.simulate(W, params, n_steps)
     y = np.asarray(y)
-    theta = np.asarray(gait.oscillator_angles(y, mu))
+    theta = np.asarray(gait.oscillator_angles(y, mu, args.reading))
     dt = oscillator.CONTROL_PERIOD_S
     period = oscillator.measure_period(theta[:, 0], dt)
     lags = {
@@ -115,7 +110,7 @@ def _add_render(sub):
         "MuJoCo's offscreen renderer (OSMesa: apt-get install libosmesa6).",
     )
     p.add_argument("rollout", help="an .npz file with 'qpos' and 'dt'")
-    p.add_argument("--model", help="MJCF file (default assets/humanoid.xml)")
+    p.add_argument("--model", help="MJCF file (default cpgevo/assets/humanoid.xml)")
     p.add_argument("--robot", type=int, default=0, help="robot index (default 0)")
     p.add_argument("--out", help="video path (default: beside the rollout, .mp4)")
     p.add_argument("--fps", type=int, default=30, help="frames per second (30)")
@@ -426,8 +421,9 @@ def _add_walk(sub):
         "walk",
         help="evaluate one genome on the planar walker and plot its walk",
         description="Walk one genome (a JSON list of 53 numbers, or the paper's "
-        "Table IV solution), print its fitness and five terms (Eqs. 8-13) and "
-        "write Fig. 6 and the oscillator plot.",
+        "Table IV solution), print its fitness and six terms (Eqs. 8-13 and "
+        "the ZMP term) and write Fig. 6 (with the ZMP trace) and the "
+        "oscillator plot.",
     )
     src = p.add_mutually_exclusive_group()
     src.add_argument(
@@ -438,6 +434,19 @@ def _add_walk(sub):
     )
     p.add_argument(
         "--out", default="runs/walk", help="folder for the figures (default runs/walk)"
+    )
+    _add_reading(p)
+
+
+def _add_reading(p):
+    from cpgevo import gait
+
+    p.add_argument(
+        "--reading",
+        default=gait.DEFAULT_READING,
+        help="joint reading: which neuron pair and gain gene drive hip pitch and "
+        f"roll ({', '.join(gait.READINGS)}; default {gait.DEFAULT_READING}, "
+        "docs/decisions.md)",
     )
 
 
@@ -450,16 +459,16 @@ def _cmd_walk(args):
     from cpgevo.plots.gait import plot_fig6, plot_oscillator
 
     genes = load_genes_file(args.genes) if args.genes else genome.paper_genome()
-    config = fitness.default_config()
+    config = fitness.FitnessConfig(reading=args.reading)
     result = fitness.evaluate_population(genes[None], config)
     total = config.warmup_steps + config.n_steps
-    trace = walker2d.simulate_walk(genes, total)
+    trace = walker2d.simulate_walk(genes, total, settings=config.walk)
     out = Path(args.out)
     name = args.genes or "paper Table IV"
     fig6 = plot_fig6(trace, out / "fig6_walk.png", title=f"walking pattern: {name}")
     _, mu = genome.decode(genes)
     y = np.asarray(trace.y)
-    theta = np.asarray(gait.oscillator_angles(y, mu))
+    theta = np.asarray(gait.oscillator_angles(y, mu, args.reading))
     osc_png = plot_oscillator(
         y, theta, oscillator.CONTROL_PERIOD_S, out / "oscillator.png"
     )
@@ -467,7 +476,7 @@ def _cmd_walk(args):
     scored = slice(config.warmup_steps, None)
     distance = float(obs.trunk[-1, 0] - obs.trunk[config.warmup_steps - 1, 0])
     seconds = config.n_steps * oscillator.CONTROL_PERIOD_S
-    print(f"genome: {name}")
+    print(f"genome: {name} (joint reading {args.reading})")
     f = float(result.fitness[0])
     if f >= fitness.WORST_FITNESS:
         print(f"fitness: {f:g} (invalid walk: non-finite)")
@@ -499,7 +508,7 @@ def _add_balance(sub):
         description="Section V.B: the evolved gait on the MJX humanoid, the "
         "arm-balance network learning online (Eqs. 15-20) and a frozen "
         "baseline; falls, time of the last fall, steady tilt, distance, "
-        "Figs. 10 and 11 and a video (experiments/balance_3d.py).",
+        "Figs. 10 and 11 and a video (cpgevo/balance_run.py).",
     )
     src = p.add_mutually_exclusive_group()
     src.add_argument("--genes", help="JSON file with 53 genes")
@@ -515,20 +524,6 @@ def _add_balance(sub):
     p.add_argument("--no-video", action="store_true", help="do not render a video")
 
 
-def _load_balance_experiment():
-    import importlib.util
-
-    path = Path(__file__).resolve().parents[1] / "experiments" / "balance_3d.py"
-    if not path.is_file():
-        raise MissingPathError(
-            f"cpgevo balance runs {path}, which is missing (use a source checkout)"
-        )
-    spec = importlib.util.spec_from_file_location("cpgevo_balance_3d", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
 def _cmd_balance(args):
     import math
 
@@ -538,8 +533,9 @@ def _cmd_balance(args):
         raise ConfigError(f"--robots must be >= 1, got {args.robots}")
     if args.genes:
         load_genes_file(args.genes)  # the same checks as walk, before MJX loads
-    exp = _load_balance_experiment()
-    summary = exp.run_balance(
+    from cpgevo import balance_run
+
+    summary = balance_run.run_balance(
         args.out,
         genes=args.genes,
         run_dir=args.run,
@@ -550,8 +546,174 @@ def _cmd_balance(args):
         video=not args.no_video,
         progress=True,
     )
-    print(exp.format_summary(summary))
+    print(balance_run.format_summary(summary))
     print(f"outputs: {args.out}")
+    return 0
+
+
+# --- connections: which connections carry the gait (issue 15) -----------------
+
+
+def _add_connections(sub):
+    p = sub.add_parser(
+        "connections",
+        help="ablation and pruning of a network's connections, and across runs",
+        description="Remove each present connection (a weight gene > 0, two "
+        "weights of Table I) in turn, all in one batch: the change in fitness, "
+        "terms and walk. Then prune greedily while the fitness stays within "
+        "--tolerance, and with several run folders compare the structure "
+        "across them. Writes connections.md / .json and figures to --out.",
+    )
+    p.add_argument(
+        "dirs",
+        nargs="*",
+        metavar="RUN_DIR",
+        help="run or sweep folders (their best.json, or with --top-k their "
+        "final population), analysed with each run's own fitness",
+    )
+    p.add_argument(
+        "--genes", action="append", metavar="FILE", help="a genes file (repeatable)"
+    )
+    p.add_argument(
+        "--paper",
+        action="store_true",
+        help="the paper's Table IV (default when nothing else is given)",
+    )
+    p.add_argument(
+        "--top-k",
+        type=int,
+        metavar="K",
+        help="the best K genomes of each RUN_DIR's newest checkpoint (default: "
+        "best.json)",
+    )
+    p.add_argument(
+        "--tolerance",
+        type=float,
+        default=0.05,
+        help="pruning keeps the fitness within this fraction of |fitness| "
+        "(default 0.05)",
+    )
+    p.add_argument("--no-prune", action="store_true", help="ablation only")
+    p.add_argument(
+        "--screen-3d",
+        action="store_true",
+        help="also the 3-D time to first fall of the full and pruned networks "
+        "(cpgevo.screen)",
+    )
+    p.add_argument(
+        "--screen-seconds",
+        type=float,
+        default=10.0,
+        help="simulated seconds of the 3-D screening (default 10)",
+    )
+    p.add_argument(
+        "--out",
+        default="runs/connections",
+        help="output folder (default runs/connections)",
+    )
+
+
+def _cmd_connections(args):
+    import math
+
+    if not (0 < args.tolerance < 1):
+        raise ConfigError(f"--tolerance must be in (0, 1), got {args.tolerance:g}")
+    if args.top_k is not None and args.top_k < 1:
+        raise ConfigError(f"--top-k must be >= 1, got {args.top_k}")
+    if args.top_k is not None and not args.dirs:
+        raise ConfigError("--top-k needs a RUN_DIR (it reads the final population)")
+    if args.screen_3d and not (
+        args.screen_seconds > 0 and math.isfinite(args.screen_seconds)
+    ):
+        raise ConfigError(
+            f"--screen-seconds must be positive, got {args.screen_seconds}"
+        )
+    from cpgevo import connections_run
+
+    # Every input is read and checked before anything is computed or written.
+    sources = [
+        s for d in args.dirs for s in connections_run.load_sources(d, args.top_k)
+    ]
+    sources += [connections_run.genes_source(path) for path in args.genes or []]
+    if args.paper or not sources:
+        sources.append(connections_run.paper_source())
+    report = connections_run.analyse(
+        sources,
+        args.out,
+        args.tolerance,
+        prune_genomes=not args.no_prune,
+        screen_seconds=args.screen_seconds if args.screen_3d else None,
+        log=_log,
+    )
+    print(connections_run.summary(report))
+    return 0
+
+
+# --- screen: which 2-D gaits stand up in 3-D (beyond the paper) -----------------
+
+
+def _add_screen(sub):
+    p = sub.add_parser(
+        "screen",
+        help="walk genomes on the 3-D robot (MJX and MuJoCo C), arms at 0",
+        description="Beyond the paper: genomes from run folders (best.json and "
+        "the top-K of the final population), genes files, Table IV and random "
+        "forward walkers walk on the 3-D robot from the standing start with the "
+        "arms at 0, in MJX and in MuJoCo C; prints and writes screening.md and "
+        "screening.json: 2-D fitness and terms, time to the first fall, falls, "
+        "forward distance, and the Spearman rank correlation of the 2-D "
+        "fitness with the time to the first fall (cpgevo/screen.py).",
+    )
+    p.add_argument("--run", nargs="*", default=[], help="run or sweep folders")
+    p.add_argument("--genes", nargs="*", default=[], help="genes files (JSON)")
+    p.add_argument(
+        "--no-paper", action="store_true", help="leave out the Table IV genome"
+    )
+    p.add_argument(
+        "--top-k", type=int, default=8, help="best K of each final population (8)"
+    )
+    p.add_argument(
+        "--random",
+        type=int,
+        default=0,
+        help="also draw N random genomes and keep those that walk >= 0.1 m (0)",
+    )
+    p.add_argument("--seed", type=int, default=0, help="seed of --random (0)")
+    p.add_argument("--seconds", type=float, default=5.0, help="simulated s (5)")
+    p.add_argument(
+        "--physics",
+        default="mjx,c",
+        help="comma-separated: mjx (float32, vmapped), c (MuJoCo C, float64)",
+    )
+    p.add_argument("--batch", type=int, default=32, help="MJX batch size (32)")
+    p.add_argument("--out", default="runs/screen", help="output folder")
+    _add_reading(p)
+
+
+def _cmd_screen(args):
+    from cpgevo import fitness, screen
+
+    if args.top_k < 0:
+        raise ConfigError(f"--top-k must be >= 0, got {args.top_k}")
+    if args.random < 0:
+        raise ConfigError(f"--random must be >= 0, got {args.random}")
+    settings = screen.ScreenSettings(
+        seconds=args.seconds,
+        batch=args.batch,
+        physics=tuple(p.strip() for p in args.physics.split(",") if p.strip()),
+        fitness_config=fitness.FitnessConfig(reading=args.reading),
+    )
+    screen.check_sources(args.run, args.genes)
+    cands = screen.collect_candidates(
+        args.run, args.genes, args.top_k, paper=not args.no_paper
+    )
+    if args.random:
+        cands += screen.random_walkers(
+            args.random, args.seed, config=settings.fitness_config
+        )
+    record = screen.screen(cands, settings, args.out, log=_log)
+    print(screen.screening_table(record, top=30))
+    print(f"outputs: {args.out}/screening.md, {args.out}/screening.json")
     return 0
 
 
@@ -566,6 +728,8 @@ _COMMANDS = {
     "resume": (_add_resume, _cmd_resume),
     "sweep": (_add_sweep, _cmd_sweep),
     "show": (_add_show, _cmd_show),
+    "connections": (_add_connections, _cmd_connections),
+    "screen": (_add_screen, _cmd_screen),
 }
 
 

@@ -12,7 +12,7 @@ TOML layout (every section and key optional; values override the preset)::
     [run]                       # checkpoint_every, keep_checkpoints, chunk, ...
     [bounds]                    # weight_min, weight_max, gain_min, gain_max
     [fitness]                   # cpgevo.fitness.FitnessConfig fields
-    [fitness_params]            # weights (5), desired_speed, desired_step_length
+    [fitness_params]            # weights (6), desired_speed, desired_step_length
     [oscillator]                # cpgevo.oscillator.OscillatorParams fields
     [[sweep.runs]]              # sweeps only: name + fitness_params overrides
 
@@ -37,7 +37,7 @@ from typing import Any
 from cpgevo.errors import ConfigError, InputFileError, MissingPathError
 
 PRESETS = ("paper", "quick", "fast")
-N_TERMS = 5
+N_TERMS = 6  # cpgevo.fitness.TERM_NAMES: Eq. (13)'s five and the ZMP term
 
 
 @dataclasses.dataclass(frozen=True)
@@ -94,13 +94,14 @@ class FitnessWeights:
     """The vmappable fitness params (Eq. 13 weights and the desired values).
 
     Attributes:
-        weights: w_1..w_5 of Eq. (13), Table III {0.2, 0.3, 0.2, 0.2, 0.1}.
+        weights: w_1..w_5 of Eq. (13), Table III {0.2, 0.3, 0.2, 0.2, 0.1},
+            and w_6 of the ZMP term (0 in the paper preset).
         desired_speed: d_v of Eq. (8), m/s.
         desired_step_length: d_l of Eq. (9), m.
         step_height_cap: step height h (m) above which Eq. (10) earns no more.
     """
 
-    weights: tuple[float, ...] = (0.2, 0.3, 0.2, 0.2, 0.1)
+    weights: tuple[float, ...] = (0.2, 0.3, 0.2, 0.2, 0.1, 0.0)
     desired_speed: float = 0.1
     desired_step_length: float = 0.05
     step_height_cap: float = 0.04
@@ -198,23 +199,30 @@ def _f32(x):
 
 # Preset overrides on top of the defaults, per section.
 def _preset_overrides(name: str) -> dict[str, dict[str, Any]]:
+    from cpgevo import fitness
+
+    # Beyond the paper: Eq. (13) plus the ZMP term (docs/results.md).
+    stable = {"weights": fitness.STABLE_WEIGHTS}
     if name == "paper":
         # Table III: N_ind 5000, 30000 generations (NOTES.md), k = 1.
         return {
             "evolution": {"population": 5000, "generations": 30000, "children": 1},
             "run": {"checkpoint_every": 2000, "chunk": 1000, "log_every": 50},
+            "fitness_params": {"weights": fitness.PAPER_WEIGHTS},
         }
     if name == "quick":
         # Compile included, well under a minute on 2 cores, 4 checkpoints.
         return {
             "evolution": {"population": 1000, "generations": 8000, "children": 1},
             "run": {"checkpoint_every": 2000, "chunk": 500, "log_every": 20},
+            "fitness_params": stable,
         }
     if name == "fast":
         # The batched form: k children per generation evaluated as one batch.
         return {
             "evolution": {"population": 5000, "generations": 1000, "children": 32},
             "run": {"checkpoint_every": 250, "chunk": 50, "log_every": 5},
+            "fitness_params": stable,
         }
     raise ConfigError(
         f"preset: unknown preset {name!r}{_suggest(name, PRESETS)}; "

@@ -349,6 +349,93 @@ def _state_spec(cfg: config.RunConfig, n_runs: int | None) -> dict[str, list]:
     }
 
 
+# --- memory --------------------------------------------------------------------
+
+# What a run holds per genome, measured once on XLA:CPU (the compiled programs'
+# ``memory_analysis()``, N = 1000 and 8000, quick and paper presets: linear in
+# N and independent of fitness.n_steps, since the walk's scan reduces as it
+# goes). The initial evaluation (one batch of N, S x N in a sweep) needs about
+# 1.83 kB of temporaries and 0.24 kB of outputs per genome; a chunk holds the
+# state (genes, fitness, terms: 236 B per genome) about 5 times (its argument,
+# result and temporaries, the host copy, the checkpoint being written). The
+# peak RSS of `cpgevo evolve --preset quick` grew by 1.4 kB per genome from
+# N = 2000 to 40000, so the estimate errs on the safe side.
+EVAL_BYTES_PER_GENOME = 2100
+STATE_COPIES = 5
+RESERVE_BYTES = 512 * 2**20  # compiles, the interpreter, plots
+
+
+def available_memory() -> int | None:
+    """Bytes this process can still allocate on the host: ``MemAvailable`` of
+    /proc/meminfo (else the physical memory), capped by a cgroup v2 limit;
+    None where neither can be read."""
+    avail = None
+    try:
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemAvailable:"):
+                avail = int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    if avail is None:
+        try:
+            avail = os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+        except (OSError, ValueError, AttributeError):
+            return None
+    try:  # a container's limit, which MemAvailable does not show
+        cg = Path("/sys/fs/cgroup")
+        limit = (cg / "memory.max").read_text().strip()
+        if limit != "max":
+            used = int((cg / "memory.current").read_text())
+            avail = min(avail, int(limit) - used)
+    except (OSError, ValueError):
+        pass
+    return avail
+
+
+def _memory_need(cfg: config.RunConfig, n_runs: int, n: int) -> int:
+    """Estimated peak bytes of a run (or sweep of ``n_runs``) of population n:
+    the larger of the initial evaluation and a chunk."""
+    from cpgevo import genome
+
+    state = (genome.N_GENES + 1 + config.N_TERMS) * 4  # genes, fitness, terms
+    initial = n * (EVAL_BYTES_PER_GENOME + 2 * state)
+    chunk = STATE_COPIES * n * state + cfg.evolution.children * EVAL_BYTES_PER_GENOME
+    return n_runs * max(initial, chunk) + RESERVE_BYTES
+
+
+def _gib(n_bytes: float) -> str:
+    return f"{n_bytes / 2**30:,.1f} GiB"
+
+
+def check_memory(cfg: config.RunConfig, n_runs: int = 1) -> None:
+    """ConfigError (one line, the largest population that fits) when the run,
+    or a sweep of ``n_runs`` runs, needs more host memory than is available.
+
+    The estimate is arithmetic on the array sizes (nothing is allocated): see
+    ``EVAL_BYTES_PER_GENOME`` and ``STATE_COPIES`` for where it comes from.
+    """
+    avail = available_memory()
+    if avail is None:
+        return
+    n = cfg.evolution.population
+    need = _memory_need(cfg, n_runs, n)
+    if need <= avail:
+        return
+    per_genome = _memory_need(cfg, n_runs, 1_000_000) - _memory_need(cfg, n_runs, 0)
+    largest = int((avail - _memory_need(cfg, n_runs, 0)) / per_genome * 1e6)
+    runs = f" x {n_runs} runs" if n_runs > 1 else ""
+    fits = (
+        f"the largest population that fits{runs} is about {largest:,}"
+        if largest >= 2
+        else "not even a population of 2 fits"
+    )
+    raise ConfigError(
+        f"evolution.population = {n:,}{runs} needs about {_gib(need)} of memory "
+        f"(genes, fitness, terms and the evaluation's working set) but this "
+        f"machine has {_gib(avail)} available; {fits}"
+    )
+
+
 # --- files ---------------------------------------------------------------------
 
 
@@ -579,6 +666,7 @@ def evolve(
     run_dir = Path(run_dir)
     config.validate(cfg)
     sharding.resolve_devices(cfg.run.devices)  # a ConfigError before any file
+    multihost.on_primary(check_memory, cfg)
     multihost.check_same("configs", config.to_dict(cfg))
 
     def setup():
@@ -608,6 +696,7 @@ def run_sweep(
     for r in sweep.runs:
         config.validate_fitness_params(r.fitness_params, f"sweep.runs.{r.name}")
     sharding.resolve_devices(sweep.base.run.devices)
+    multihost.on_primary(check_memory, sweep.base, len(sweep.runs))
     record = _config_record(
         "sweep", sweep.base, {"runs": [_sweep_run_dict(r) for r in sweep.runs]}
     )
@@ -710,6 +799,8 @@ def resume(
         if devices is not None:
             new = config.with_overrides(new, **{"run.devices": devices})
         sharding.resolve_devices(new.run.devices)
+        # Another machine may have less memory than the one that started it.
+        check_memory(new, len(record["runs"]) if record["kind"] == "sweep" else 1)
         return record, stored, new, allow
 
     got = multihost.on_primary(read)
@@ -740,7 +831,9 @@ def resume(
                     f"{run_dir} is at generation {gen}; evolution.generations "
                     f"({new.evolution.generations}) must be at least that"
                 )
-            log(f"cpgevo: resuming {run_dir} from generation {gen}")
+            done = gen == new.evolution.generations
+            again = " (finished: writing best.json and the figures again)"
+            log(f"cpgevo: resuming {run_dir} from generation {gen}" + again * done)
             restored = (gen, tree)
         # Only now, with every check passed, does the stored config change.
         if new != stored:
@@ -1148,9 +1241,11 @@ def describe(run_dir: str | os.PathLike) -> str:
         f"children {ev.get('children')}, generations {total}, seed {ev.get('seed')}",
     ]
     steps = checkpoint.list_steps(run_dir / CHECKPOINTS)
-    status = {}
-    if (run_dir / STATUS_FILE).is_file():
-        status = read_json(run_dir / STATUS_FILE)
+    status = _read_optional(run_dir / STATUS_FILE)  # only the speed: {} if torn
+    status = status if isinstance(status, dict) else {}
+    # best.json and summary.json are rebuilt from the newest checkpoint by
+    # `cpgevo resume` (of the sweep, for a member): say so, show the rest.
+    rebuild = f"cpgevo resume {record.get('sweep') or run_dir}"
     if record.get("kind") == "sweep-member":
         lines.append(f"member of the sweep {record.get('sweep')}")
     elif steps:
@@ -1164,11 +1259,14 @@ def describe(run_dir: str | os.PathLike) -> str:
     else:
         lines.append("progress: no checkpoint yet")
     if record.get("kind") == "sweep":
+        summary = None
         if (run_dir / SUMMARY_FILE).is_file():
-            summ = read_json(run_dir / SUMMARY_FILE)
-            for r in summ["runs"]:
-                terms = ", ".join(f"{k} {v:.4g}" for k, v in r["terms"].items())
-                lines.append(f"  {r['name']}: best {r['fitness']:.6g} ({terms})")
+            try:
+                summary = _summary_lines(read_json(run_dir / SUMMARY_FILE))
+            except _MALFORMED as err:
+                lines.append(_unreadable(run_dir / SUMMARY_FILE, err, rebuild))
+        if summary is not None:
+            lines += summary
             lines.append(
                 f"summary: {run_dir / 'summary.md'}, {run_dir / 'tradeoff.png'}"
             )
@@ -1176,23 +1274,61 @@ def describe(run_dir: str | os.PathLike) -> str:
             for r in record.get("runs", []):
                 lines.append(f"  {r['name']}: {run_dir / 'runs' / r['name']}")
         return "\n".join(lines)
+    best = None
     if (run_dir / BEST_FILE).is_file():
-        best = read_json(run_dir / BEST_FILE)
-        terms = ", ".join(f"{k} {v:.4g}" for k, v in best["terms"].items())
-        lines.append(
-            f"best fitness {best['fitness']:.6g} at generation "
-            f"{best['generation']} ({terms})"
-        )
+        try:
+            best = _best_line(read_json(run_dir / BEST_FILE))
+        except _MALFORMED as err:
+            lines.append(_unreadable(run_dir / BEST_FILE, err, rebuild))
+    if best is not None:
+        lines.append(best)
         lines.append(f"best genome: {run_dir / BEST_FILE}")
     else:
         rows = read_metrics(run_dir / METRICS_FILE)
         if rows:
             last = rows[-1]
+            finished = steps and total is not None and steps[-1] >= total
             lines.append(
                 f"best fitness so far {last['best']:.6g} at generation "
-                f"{last['generation']} (not finished: cpgevo resume {run_dir})"
+                f"{last['generation']} (from {METRICS_FILE}"
+                + ("" if finished else f"; not finished: cpgevo resume {run_dir}")
+                + ")"
             )
     figs = sorted(p.name for p in run_dir.glob("*.png"))
     if figs:
         lines.append("figures: " + ", ".join(str(run_dir / f) for f in figs))
     return "\n".join(lines)
+
+
+# Reading best.json / summary.json: torn or not JSON (CheckpointError), or JSON
+# of another shape.
+_MALFORMED = (CheckpointError, KeyError, TypeError, ValueError, AttributeError)
+
+
+def _read_optional(path: Path) -> Any:
+    """A JSON file that only adds detail: None if missing or unreadable."""
+    try:
+        return read_json(path) if path.is_file() else None
+    except CheckpointError:
+        return None
+
+
+def _best_line(best: Any) -> str:
+    terms = ", ".join(f"{k} {float(v):.4g}" for k, v in best["terms"].items())
+    return (
+        f"best fitness {float(best['fitness']):.6g} at generation "
+        f"{int(best['generation'])} ({terms})"
+    )
+
+
+def _summary_lines(summary: Any) -> list[str]:
+    lines = []
+    for r in summary["runs"]:
+        terms = ", ".join(f"{k} {float(v):.4g}" for k, v in r["terms"].items())
+        lines.append(f"  {r['name']}: best {float(r['fitness']):.6g} ({terms})")
+    return lines
+
+
+def _unreadable(path: Path, err: BaseException, rebuild: str) -> str:
+    why = str(err) if isinstance(err, CheckpointError) else f"{path} is malformed"
+    return f"{why}; `{rebuild}` rebuilds it from the latest checkpoint"

@@ -8,7 +8,8 @@ oscillator settle)::
     h     = mean_k min(h_k, h_cap)                  (Eq. 10, per step taken)
     E_lat = mean_t |CoM_y(t) - support_y(t)|    (Eq. 11, the paper's z: lateral)
     E_fwd = mean_t |CoM_x(t) - support_x(t)|    (Eq. 12, the paper's x: forward)
-    f = w1 E_v + w2 E_l - w3 h + w4 E_lat + w5 E_fwd      (Eq. 13, minimised)
+    E_zmp = mean_t dist(ZMP(t), support polygon)  (not in the paper)
+    f = w1 E_v + w2 E_l - w3 h + w4 E_lat + w5 E_fwd + w6 E_zmp  (Eq. 13, min.)
 
 where ``h_k`` is Eq. (10)'s running maximum of the swing foot's height while
 the trunk is behind its ankle, taken over the swing of step k. Two changes
@@ -24,6 +25,13 @@ are measured from the support sole's centre. Eqs. (8), (11), (12) are sums in
 the paper; they are divided by ``T`` here so that weights do not depend on the
 evaluation time. The paper's frame has ``y`` up and ``z`` lateral; ours has
 ``z`` up (docs/decisions.md).
+
+The sixth term is ours (docs/decisions.md, "A ZMP that means something"): the
+cart-table zero-moment point of a low-passed CoM (``walker2d.zmp``), its
+distance outside the support sole's rectangle (both soles' hull in double
+support), averaged over T. The paper's preset gives it weight 0; the quick and
+fast presets use :data:`STABLE_WEIGHTS`. How genes become joint targets (the
+joint reading, the crossing rule) is ``FitnessConfig``'s ``walk`` settings.
 
 Invalid walks get ``WORST_FITNESS``: a genome with a non-finite gene or a
 walk that becomes non-finite. A foot cannot stay below the floor: the walker
@@ -50,8 +58,13 @@ TERM_NAMES = (
     "step_height",
     "com_lateral",
     "com_forward",
+    "zmp_outside",
 )
-DEFAULT_WEIGHTS = (0.2, 0.3, 0.2, 0.2, 0.1)  # Table III
+N_TERMS = len(TERM_NAMES)
+PAPER_WEIGHTS = (0.2, 0.3, 0.2, 0.2, 0.1, 0.0)  # Table III; no ZMP term
+# Table III plus the ZMP term (docs/results.md, "The stable fitness").
+STABLE_WEIGHTS = (0.2, 0.3, 0.2, 0.2, 0.1, 0.5)
+DEFAULT_WEIGHTS = PAPER_WEIGHTS
 WORST_FITNESS = 1.0e6
 
 
@@ -67,11 +80,17 @@ class FitnessConfig:
       speed_filter_s: time constant (s) of the first-order low-pass filter
         that turns the trunk's step-to-step speed into Eq. (8)'s v(t); 0 uses
         the raw speed.
+      reading, foot_clearance, zmp_filter_hz, double_support_height: the
+        walk settings (``walker2d.WalkSettings``, which documents them).
     """
 
     n_steps: int = 500
     warmup_steps: int = 100
     speed_filter_s: float = 0.25
+    reading: str = gait.DEFAULT_READING
+    foot_clearance: float = walker2d.MIN_SOLE_GAP
+    zmp_filter_hz: float = walker2d.ZMP_FILTER_HZ
+    double_support_height: float = walker2d.DOUBLE_SUPPORT_HEIGHT
 
     def __post_init__(self):
         for name in ("n_steps", "warmup_steps"):
@@ -88,6 +107,19 @@ class FitnessConfig:
             raise ConfigError(
                 f"fitness.warmup_steps must be >= 0, got {self.warmup_steps}"
             )
+        try:
+            self.walk  # noqa: B018  (validates the walk settings)
+        except ConfigError as err:
+            raise ConfigError(f"fitness.{err}") from None
+
+    @property
+    def walk(self) -> walker2d.WalkSettings:
+        return walker2d.WalkSettings(
+            reading=self.reading,
+            foot_clearance=self.foot_clearance,
+            zmp_filter_hz=self.zmp_filter_hz,
+            double_support_height=self.double_support_height,
+        )
 
 
 @partial(
@@ -99,7 +131,8 @@ class FitnessConfig:
 class FitnessParams:
     """The numbers a sweep varies (a pytree: vmap over it).
 
-    weights: ``[5]``, Eq. (13)'s w1..w5 in ``TERM_NAMES`` order.
+    weights: ``[6]``, Eq. (13)'s w1..w5 and the ZMP term's w6, in
+      ``TERM_NAMES`` order.
     desired_speed: d_v (m/s). desired_step_length: d_l (m).
     step_height_cap: the step height (m) above which h earns nothing more.
     """
@@ -123,7 +156,8 @@ def default_params(
     desired_step_length=0.05,
     step_height_cap=0.04,
 ) -> FitnessParams:
-    """Table III's weights; d_v = 0.1 m/s, d_l = 0.05 m, h_cap = 0.04 m.
+    """Table III's weights (ZMP weight 0); d_v = 0.1 m/s, d_l = 0.05 m,
+    h_cap = 0.04 m.
 
     See docs/decisions.md.
 
@@ -149,9 +183,10 @@ def validate_params(params: FitnessParams) -> None:
         cap = np.asarray(params.step_height_cap)
     except jax.errors.TracerArrayConversionError:
         return
-    if weights.shape[-1:] != (5,):
+    if weights.shape[-1:] != (N_TERMS,):
         raise ConfigError(
-            f"fitness weights must have 5 entries, got shape {weights.shape}"
+            f"fitness weights must have {N_TERMS} entries ({', '.join(TERM_NAMES)}), "
+            f"got shape {weights.shape}"
         )
     if not np.all(np.isfinite(weights)):
         raise ConfigError(f"fitness weights must be finite, got {weights}")
@@ -164,7 +199,7 @@ def validate_params(params: FitnessParams) -> None:
 
 
 class FitnessResult(NamedTuple):
-    """fitness ``[N]`` (minimised) and the five terms ``[N, 5]``."""
+    """fitness ``[N]`` (minimised) and the terms ``[N, 6]``."""
 
     fitness: jax.Array
     terms: jax.Array
@@ -179,18 +214,21 @@ class _Acc(NamedTuple):
     height: jax.Array  # sum over steps of the capped swing maxima
     com_lateral: jax.Array
     com_forward: jax.Array
+    zmp_outside: jax.Array
     finite: jax.Array
 
 
 def _acc_init() -> _Acc:
     z = jnp.zeros((), jnp.float32)
-    return _Acc(z, z, z, z, z, z, z, z, jnp.ones((), bool))
+    return _Acc(z, z, z, z, z, z, z, z, z, jnp.ones((), bool))
 
 
 def accumulate(
-    acc: _Acc, obs: walker2d.WalkerObs, params: FitnessParams, scored, config
-):
-    """Add one control step's observation to the running sums (if ``scored``)."""
+    acc: _Acc, obs: walker2d.WalkerObs, zmp_outside, params: FitnessParams, scored,
+    config,
+):  # fmt: skip
+    """Add one control step's observation and ZMP distance (m) to the running
+    sums (if ``scored``)."""
     w = jnp.where(scored, 1.0, 0.0)
     gain = (
         min(walker2d.DT / config.speed_filter_s, 1.0) if config.speed_filter_s else 1.0
@@ -215,12 +253,13 @@ def accumulate(
         height=acc.height + step_w * step_height,
         com_lateral=acc.com_lateral + w * jnp.abs(obs.com[1] - obs.anchor[1]),
         com_forward=acc.com_forward + w * jnp.abs(obs.com[0] - obs.anchor[0]),
+        zmp_outside=acc.zmp_outside + w * zmp_outside,
         finite=acc.finite & jnp.all(jnp.isfinite(obs.trunk)),
     )
 
 
 def terms_from(acc: _Acc, params: FitnessParams, n_scored: int) -> jax.Array:
-    """The five terms ``[5]`` from the running sums."""
+    """The terms ``[6]`` from the running sums."""
     took_steps = acc.n_steps > 0
     per_step = 1.0 / jnp.maximum(acc.n_steps, 1.0)
     step_error = jnp.where(
@@ -233,13 +272,15 @@ def terms_from(acc: _Acc, params: FitnessParams, n_scored: int) -> jax.Array:
             acc.height * per_step,
             acc.com_lateral / n_scored,
             acc.com_forward / n_scored,
+            acc.zmp_outside / n_scored,
         ]
     )
 
 
 def combine(terms: jax.Array, weights: jax.Array) -> jax.Array:
-    """Eq. (13): ``w1 E_v + w2 E_l - w3 h + w4 E_lat + w5 E_fwd``."""
-    signs = jnp.array([1.0, 1.0, -1.0, 1.0, 1.0], jnp.float32)
+    """Eq. (13) and the ZMP term: ``w1 E_v + w2 E_l - w3 h + w4 E_lat + w5 E_fwd
+    + w6 E_zmp``."""
+    signs = jnp.array([1.0, 1.0, -1.0, 1.0, 1.0, 1.0], jnp.float32)
     return jnp.sum(terms * (weights * signs), axis=-1)
 
 
@@ -254,20 +295,18 @@ def _evaluate_one(genes, params: FitnessParams, config: FitnessConfig, osc, geom
     finite_genes = jnp.all(jnp.isfinite(genes))
     genes = jnp.where(finite_genes, genes, 0.0)
     W, mu = genome.decode(genes)
-    state0 = oscillator.default_state()
-    walker0 = walker2d.init(geom, gait.leg_targets(oscillator.output(state0.x), mu))
+    walk = config.walk
 
     def body(carry, t):
-        osc_state, walker, acc = carry
-        osc_state, y = oscillator.step_control(W, osc, osc_state)
-        walker, obs = walker2d.step(geom, walker, gait.leg_targets(y, mu))
-        acc = accumulate(acc, obs, params, t >= config.warmup_steps, config)
-        return (osc_state, walker, acc), None
+        walk_carry, acc = carry
+        walk_carry, out = walker2d.walk_step(geom, walk, osc, W, mu, walk_carry)
+        scored = t >= config.warmup_steps
+        acc = accumulate(acc, out.obs, out.zmp_outside, params, scored, config)
+        return (walk_carry, acc), None
 
     total = config.warmup_steps + config.n_steps
-    (_, _, acc), _ = jax.lax.scan(
-        body, (state0, walker0, _acc_init()), jnp.arange(total)
-    )
+    carry0 = (walker2d.walk_start(geom, walk, mu), _acc_init())
+    (_, acc), _ = jax.lax.scan(body, carry0, jnp.arange(total))
     return _finish(acc, params, config, finite_genes)
 
 
@@ -275,7 +314,8 @@ def score_trajectory(qs, params=None, config=None, robot=None) -> FitnessResult:
     """Fitness of a given joint trajectory ``qs[warmup + T, 12]`` (one walk).
 
     The walker starts from ``qs[0]``; the first ``config.warmup_steps`` steps
-    are walked but not scored. Returns scalars ``fitness`` and ``terms[5]``.
+    are walked but not scored. The targets are taken as given (no reading, no
+    crossing rule). Returns scalars ``fitness`` and ``terms[6]``.
     """
     config = default_config() if config is None else config
     params = default_params() if params is None else params
@@ -284,16 +324,26 @@ def score_trajectory(qs, params=None, config=None, robot=None) -> FitnessResult:
     if qs.shape != (total, 12):
         raise ConfigError(f"qs must have shape [{total}, 12], got {qs.shape}")
     geom = walker2d.geometry(robot)
+    walk = config.walk
+    half = geom.foot_half_size[:2]
 
     def body(carry, inputs):
-        walker, acc = carry
+        walker, com_filter, acc = carry
         q, t = inputs
         walker, obs = walker2d.step(geom, walker, q)
-        acc = accumulate(acc, obs, params, t >= config.warmup_steps, config)
-        return (walker, acc), None
+        com_filter, a = walker2d.com_filter_step(com_filter, obs.com, walk.omega)
+        p = walker2d.zmp(com_filter.pos, a)
+        double = obs.swing[2] <= walk.double_support_height
+        outside = walker2d.distance_outside_support(
+            p, obs.anchor[:2], obs.swing[:2], double, half
+        )
+        acc = accumulate(acc, obs, outside, params, t >= config.warmup_steps, config)
+        return (walker, com_filter, acc), None
 
-    carry0 = (walker2d.init(geom, qs[0]), _acc_init())
-    (_, acc), _ = jax.lax.scan(body, carry0, (qs, jnp.arange(total)))
+    walker0 = walker2d.init(geom, qs[0])
+    com0 = walker0.trunk + walker2d.leg_kinematics(geom, qs[0]).com
+    carry0 = (walker0, walker2d.com_filter_init(com0), _acc_init())
+    (_, _, acc), _ = jax.lax.scan(body, carry0, (qs, jnp.arange(total)))
     return FitnessResult(*_finish(acc, params, config, jnp.all(jnp.isfinite(qs))))
 
 
@@ -314,13 +364,14 @@ def evaluate(
       robot: a ``cpgevo.robot.Robot``; default ``assets/humanoid.xml``.
 
     Returns:
-      ``FitnessResult(fitness[N], terms[N, 5])``; invalid walks get
+      ``FitnessResult(fitness[N], terms[N, 6])``; invalid walks get
       ``WORST_FITNESS`` and zero terms.
     """
     genes = jnp.asarray(genes, jnp.float32)
     if genes.ndim != 2 or genes.shape[-1] != genome.N_GENES:
         raise ConfigError(f"genes must have shape [N, 53], got {genes.shape}")
     geom = walker2d.geometry(robot)
+    walker2d.feet(geom, config.walk)  # a clearance the robot cannot take: here
     f, terms = jax.vmap(lambda g: _evaluate_one(g, params, config, osc, geom))(genes)
     return FitnessResult(fitness=f, terms=terms)
 

@@ -45,7 +45,7 @@ from mujoco import mjx
 
 from cpgevo import gait, genome, oscillator
 from cpgevo.errors import ConfigError
-from cpgevo.robot import Robot, load_robot
+from cpgevo.robot import MIN_SOLE_GAP, Robot, foot_geometry, load_robot
 
 SOLVERS = ("cg",)
 
@@ -67,6 +67,9 @@ class HumanoidConfig:
         standing) drops below this (m).
       reset_on_fall: put the robot back standing after a fall (the fall is
         counted either way).
+      reading: the joint reading (``gait.READINGS``), as in the walker.
+      foot_clearance: the crossing rule's smallest gap between the soles (m),
+        as in the walker (``gait.leg_targets``).
       init_noise: standard deviation (rad) of Gaussian noise added to the
         joint angles at each reset, drawn from the state's key; 0 for a
         deterministic start. Above 0, every step also computes the fresh
@@ -82,6 +85,8 @@ class HumanoidConfig:
     fall_height: float = 0.15
     reset_on_fall: bool = True
     init_noise: float = 0.0
+    reading: str = gait.DEFAULT_READING
+    foot_clearance: float = MIN_SOLE_GAP
 
     def __post_init__(self):
         ratio = oscillator.CONTROL_PERIOD_S / self.timestep if self.timestep > 0 else 0
@@ -104,6 +109,7 @@ class HumanoidConfig:
             raise ConfigError(f"fall_height must be >= 0 m, got {self.fall_height}")
         if not self.init_noise >= 0:
             raise ConfigError(f"init_noise must be >= 0, got {self.init_noise}")
+        gait.reading(self.reading)
 
     @property
     def n_substeps(self) -> int:
@@ -189,6 +195,21 @@ def _upright_cos(quat: jax.Array) -> jax.Array:
     return 1.0 - 2.0 * (x * x + y * y)
 
 
+def _uncommitted(tree):
+    """``tree`` with its arrays copied to uncommitted device arrays.
+
+    ``mjx.put_model`` / ``put_data`` commit every array to a device. A reset
+    from uncommitted keys then mixed committed (the standing data) and
+    uncommitted leaves, while a jitted rollout returns all of them committed:
+    its second call, fed the state it returned, compiled again. Uncommitted
+    in, uncommitted out keeps one signature (jit does not commit its outputs
+    for closed-over constants).
+    """
+    return jax.tree.map(
+        lambda x: jnp.asarray(np.asarray(x)) if isinstance(x, jax.Array) else x, tree
+    )
+
+
 class HumanoidEnv:
     """The compiled MJX model and the pure ``reset`` / ``step`` functions.
 
@@ -211,7 +232,8 @@ class HumanoidEnv:
         )
         self.robot = load_robot(self.config.model_path) if robot is None else robot
         self.mj_model = self.make_mj_model(self.config, self.robot)
-        self.mjx_model = mjx.put_model(self.mj_model, impl="jax")
+        self.mjx_model = _uncommitted(mjx.put_model(self.mj_model, impl="jax"))
+        self.feet = foot_geometry(self.robot, self.config.foot_clearance)
         r = self.robot
         self._leg_act = jnp.asarray(r.leg_actuator)
         self._arm_act = jnp.asarray(r.arm_actuator)
@@ -225,7 +247,7 @@ class HumanoidEnv:
         data.ctrl[r.leg_actuator] = r.stand_qpos[r.leg_qpos_adr]
         data.ctrl[r.arm_actuator] = r.stand_qpos[r.arm_qpos_adr]
         mujoco.mj_forward(self.mj_model, data)
-        self._stand_data = mjx.put_data(self.mj_model, data, impl="jax")
+        self._stand_data = _uncommitted(mjx.put_data(self.mj_model, data, impl="jax"))
 
     @staticmethod
     def make_mj_model(config: HumanoidConfig, robot: Robot) -> mujoco.MjModel:
@@ -321,7 +343,7 @@ class HumanoidEnv:
           ``arm_action`` clipped to the shoulder ranges.
         """
         osc, y = oscillator.step_control(state.W, self.osc_params, state.osc)
-        q_leg = gait.leg_targets(y, state.mu)
+        q_leg = gait.leg_targets(y, state.mu, self.config.reading, self.feet)
         arms = jnp.clip(
             jnp.asarray(arm_action, jnp.float32), self._arm_lo, self._arm_hi
         )

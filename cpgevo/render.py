@@ -10,8 +10,11 @@ Headless rendering. On Linux without a display MuJoCo renders through OSMesa
 backend from ``MUJOCO_GL`` when it is first imported, so :func:`setup_gl`
 sets ``MUJOCO_GL`` (default ``osmesa``) and, if ``mujoco`` was already
 imported with another backend, swaps the context class MuJoCo's renderer uses.
-A missing library raises one :class:`~cpgevo.errors.CpgevoError` line saying
-what to install.
+A missing or broken GL library raises one :class:`~cpgevo.errors.CpgevoError`
+line saying what to install, wherever it shows: at import, when the context is
+created (PyOpenGL leaves the functions of a library it cannot find null, so a
+missing libOSMesa is an ``OpenGL.error.NullFunctionError`` inside
+``mujoco.Renderer``) or at a frame.
 
 Writing. MP4 (H.264) with imageio's ffmpeg plugin (``imageio-ffmpeg`` ships
 its ffmpeg binary); if that fails the same frames go to a GIF beside it.
@@ -32,10 +35,38 @@ from cpgevo.errors import ConfigError, CpgevoError
 
 _BACKENDS = {"osmesa": "mujoco.osmesa", "egl": "mujoco.egl", "glfw": "mujoco.glfw"}
 _INSTALL_HINT = {
-    "osmesa": "apt-get install -y libosmesa6 (and pip install PyOpenGL)",
-    "egl": "apt-get install -y libegl1 (and pip install PyOpenGL)",
+    "osmesa": "libosmesa6 (Debian/Ubuntu: apt-get install -y libosmesa6) and "
+    "PyOpenGL, or use MUJOCO_GL=egl on a machine with a GPU",
+    "egl": "libegl1 (Debian/Ubuntu: apt-get install -y libegl1) and PyOpenGL, "
+    "or use MUJOCO_GL=osmesa (software rendering)",
     "glfw": "pip install glfw, and a display",
 }
+
+
+def _gl_errors() -> tuple[type[BaseException], ...]:
+    """What creating or using a GL context raises when the GL library is
+    missing or broken: the loader's errors, MuJoCo's, and PyOpenGL's own
+    (``OpenGL.error.Error``: ``NullFunctionError``, ``GLError``). Call after
+    :func:`setup_gl`: importing PyOpenGL fixes its platform."""
+    import mujoco
+
+    errors = [RuntimeError, ImportError, OSError, AttributeError, mujoco.FatalError]
+    try:
+        from OpenGL.error import Error
+    except ImportError:
+        pass
+    else:
+        errors.append(Error)
+    return tuple(errors)
+
+
+def _gl_failure(what: str, err: BaseException) -> CpgevoError:
+    backend = os.environ.get("MUJOCO_GL", "")
+    # PyOpenGL's messages run on ("... Check bool(f) before calling."): the
+    # first sentence says what is missing.
+    reason = f"{type(err).__name__}: {str(err).split('. ')[0].strip()}"
+    hint = _INSTALL_HINT.get(backend, "a GL library")
+    return CpgevoError(f"{what} ({reason}); install {hint}")
 
 
 def default_backend() -> str:
@@ -77,11 +108,11 @@ def _load_context_class(backend: str):
     try:
         module = importlib.import_module(_BACKENDS[backend])
         cls = module.GLContext
-    except (ImportError, OSError, AttributeError, RuntimeError) as err:
+    except Exception as err:  # whatever the GL library raises (_gl_errors)
         missing = "PyOpenGL" if "OpenGL" in str(err) and "No module" in str(err) else ""
         what = "pip install PyOpenGL" if missing else _INSTALL_HINT[backend]
         raise CpgevoError(
-            f"MuJoCo {backend} rendering unavailable ({err}); install: {what}"
+            f"MuJoCo {backend} rendering unavailable ({err}); install {what}"
         ) from None
     return cls
 
@@ -157,24 +188,29 @@ class _FrameSource:
         glob.offheight = max(int(glob.offheight), int(height))
         self.data = mujoco.MjData(self.model)
         self.camera = tracking_camera(self.model) if camera is None else camera
+        self._gl_errors = _gl_errors()
         try:
             self.renderer = mujoco.Renderer(self.model, height=height, width=width)
-        except (RuntimeError, ImportError, OSError) as err:
-            raise CpgevoError(
-                f"cannot create a MuJoCo GL context ({err}); install: "
-                f"{_INSTALL_HINT.get(os.environ.get('MUJOCO_GL', ''), 'a GL library')}"
-            ) from None
+        except self._gl_errors as err:
+            raise _gl_failure("cannot create a MuJoCo GL context", err) from None
 
     def frame(self, qpos) -> np.ndarray:
         import mujoco
 
         self.data.qpos[:] = qpos
         mujoco.mj_forward(self.model, self.data)
-        self.renderer.update_scene(self.data, camera=self.camera)
-        return self.renderer.render()
+        try:
+            self.renderer.update_scene(self.data, camera=self.camera)
+            return self.renderer.render()
+        except self._gl_errors as err:
+            # A CpgevoError, so the MP4 writer's fallback to GIF leaves it alone.
+            raise _gl_failure("MuJoCo rendering failed", err) from None
 
     def close(self):
-        self.renderer.close()
+        try:
+            self.renderer.close()
+        except self._gl_errors:
+            pass  # a context that failed to render: the error above says why
 
 
 def _check_qpos(model, qpos) -> np.ndarray:

@@ -1,4 +1,4 @@
-"""The robot: joints, limits, geometry and masses, read from ``assets/``.
+"""The robot: joints, limits, geometry and masses, read from ``cpgevo/assets/``.
 
 The single source of truth for both simulations: the planar walker
 (``walker2d``) takes its leg chains, link masses and foot size from here, and
@@ -6,7 +6,8 @@ the 3-D environment (``humanoid``) takes the compiled MuJoCo model and the
 qpos / qvel / actuator addresses. Nothing here is typed twice: every number is
 read from the MJCF with the ``mujoco`` package (``body_pos``, ``jnt_axis``,
 ``body_mass``, ``body_ipos``, ``geom_size``, ...). This is the only module that
-reads ``assets/``.
+reads ``assets/``: package data, found with :mod:`importlib.resources`, so a
+wheel, an editable install and a source checkout read the same file.
 
 Conventions (docs/conventions.md): world ``x`` forward, ``y`` left, ``z`` up;
 the 12 leg joints in the order of :data:`LEG_JOINT_NAMES` with the axes of
@@ -25,17 +26,37 @@ for ``k = 0``) and unit axes ``leg_axes[side, k]``; side 0 is left, 1 right.
 
 from __future__ import annotations
 
+import atexit
+import contextlib
 import dataclasses
 import functools
+import importlib.resources
+from functools import partial
 from pathlib import Path
 
 import mujoco
 import numpy as np
 
 from cpgevo.errors import InputFileError, MissingPathError
-from cpgevo.gait import ARM_JOINT_NAMES, LEG_JOINT_NAMES
+from cpgevo.gait import ARM_JOINT_NAMES, LEG_JOINT_NAMES, FootGeometry, with_min_gap
 
-DEFAULT_PATH = Path(__file__).resolve().parents[1] / "assets" / "humanoid.xml"
+_EXTRACTED = contextlib.ExitStack()  # assets of a zipped install, extracted once
+atexit.register(_EXTRACTED.close)
+
+
+def asset_path(name: str) -> Path:
+    """The file ``name`` of the package's ``assets/`` folder, as a real path.
+
+    MuJoCo opens files by path; a package imported from a zip archive has none,
+    so there the file is extracted for the life of the process.
+    """
+    ref = importlib.resources.files("cpgevo").joinpath("assets", name)
+    if isinstance(ref, Path):
+        return ref.resolve()
+    return Path(_EXTRACTED.enter_context(importlib.resources.as_file(ref)))
+
+
+DEFAULT_PATH = asset_path("humanoid.xml")
 
 # docs/conventions.md: the axes of the joints named in gait.py.
 _YAW, _ROLL, _PITCH = (0.0, 0.0, 1.0), (1.0, 0.0, 0.0), (0.0, -1.0, 0.0)
@@ -359,7 +380,8 @@ def load_robot(path: str | Path | None = None) -> Robot:
     """Reads, validates and caches the robot model.
 
     Args:
-      path: an MJCF file; ``None`` for ``assets/humanoid.xml``.
+      path: an MJCF file; ``None`` for :data:`DEFAULT_PATH`
+        (``cpgevo/assets/humanoid.xml``).
 
     Returns:
       The :class:`Robot`; the same object for the same resolved path.
@@ -370,3 +392,38 @@ def load_robot(path: str | Path | None = None) -> Robot:
     """
     path = DEFAULT_PATH if path is None else Path(path).expanduser().resolve()
     return _load_cached(path)
+
+
+# The smallest lateral gap between the soles' rectangles that the crossing rule
+# keeps (docs/decisions.md, "Feet never cross"): 5 mm, about the 3-D servos'
+# lateral tracking error of a foot in the walking rollouts.
+MIN_SOLE_GAP = 0.005
+
+
+def foot_geometry(robot: Robot, min_gap: float = MIN_SOLE_GAP):
+    """The legs' frontal-plane numbers for ``gait.leg_targets``'s crossing rule.
+
+    Raises:
+      ConfigError: ``min_gap`` is negative or not below the standing gap.
+      InputFileError: a leg link below the hip roll joint has a lateral
+        offset, or the legs differ (the closed-form rule assumes neither;
+        docs/conventions.md).
+    """
+    off = np.asarray(robot.leg_offsets, np.float64)
+    if np.any(np.abs(off[:, 2:, 1]) > 1e-9):
+        raise _bad(robot.path, "leg links below the hip roll have a lateral offset")
+    if not np.allclose(off[0, 1:, [0, 2]], off[1, 1:, [0, 2]]):
+        raise _bad(robot.path, "the two legs' links differ")
+    roll_y = off[:, 0, 1] + off[:, 1, 1]
+    sole_y = np.asarray(robot.sole_offset, np.float64)[:, 1]
+    f32 = partial(np.asarray, dtype=np.float32)
+    feet = FootGeometry(
+        roll_y=f32(roll_y),
+        sole_y=f32(sole_y),
+        half_width=np.float32(robot.foot_half_size[1]),
+        thigh=f32(off[0, 3, [0, 2]]),
+        shank=f32(off[0, 4, [0, 2]]),
+        drop=np.float32(off[0, 2, 2] + off[0, 5, 2]),
+        min_gap=np.float32(0.0),
+    )
+    return with_min_gap(feet, min_gap)

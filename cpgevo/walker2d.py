@@ -31,10 +31,67 @@ import jax.numpy as jnp
 import numpy as np
 
 from cpgevo import gait, genome, oscillator
-from cpgevo.robot import Robot, load_robot
+from cpgevo.errors import ConfigError
+from cpgevo.robot import MIN_SOLE_GAP, Robot, foot_geometry, load_robot
 
 DT = oscillator.CONTROL_PERIOD_S
 LEFT, RIGHT = 0, 1
+# The ZMP's CoM filter and double support (docs/decisions.md, "A ZMP that
+# means something"): a 2 Hz critically damped low-pass, the step frequency of
+# a 1 s gait cycle, which the robot's servos follow; double support while the
+# swing sole is within 5 mm of the floor.
+ZMP_FILTER_HZ = 2.0
+DOUBLE_SUPPORT_HEIGHT = 0.005
+
+
+@dataclasses.dataclass(frozen=True)
+class WalkSettings:
+    """How genes become a walk beyond the oscillator (hashable, static).
+
+    Attributes:
+      reading: the joint reading, a name in ``gait.READINGS``.
+      foot_clearance: smallest lateral gap (m) between the soles that the
+        crossing rule keeps (``gait.leg_targets``); part of the robot's
+        physics, in every preset.
+      zmp_filter_hz: natural frequency (Hz) of the CoM filter behind the ZMP.
+      double_support_height: the swing sole counts as down below this (m).
+    """
+
+    reading: str = gait.DEFAULT_READING
+    foot_clearance: float = MIN_SOLE_GAP
+    zmp_filter_hz: float = ZMP_FILTER_HZ
+    double_support_height: float = DOUBLE_SUPPORT_HEIGHT
+
+    def __post_init__(self):
+        check_settings(self.reading, self.foot_clearance, self.zmp_filter_hz,
+                       self.double_support_height)  # fmt: skip
+
+    @property
+    def omega(self) -> float:
+        return 2.0 * np.pi * self.zmp_filter_hz
+
+
+def check_settings(reading, foot_clearance, zmp_filter_hz, double_support_height):
+    """ConfigError for a bad reading name or out-of-range walk settings."""
+    gait.reading(reading)
+    if not (isinstance(foot_clearance, int | float) and foot_clearance >= 0):
+        raise ConfigError(f"foot_clearance must be >= 0 m, got {foot_clearance!r}")
+    # Semi-implicit Euler needs omega * DT < 2 (com_filter_step).
+    top = 1.0 / (np.pi * DT)
+    if not (isinstance(zmp_filter_hz, int | float) and 0 < zmp_filter_hz < top):
+        raise ConfigError(
+            f"zmp_filter_hz must be in (0, {top:.0f}) Hz, got {zmp_filter_hz!r}"
+        )
+    if not (isinstance(double_support_height, int | float)
+            and double_support_height >= 0):  # fmt: skip
+        raise ConfigError(
+            f"double_support_height must be >= 0 m, got {double_support_height!r}"
+        )
+
+
+def feet(geom: Geometry, settings: WalkSettings) -> gait.FootGeometry:
+    """The crossing rule's geometry with the settings' clearance (checked)."""
+    return gait.with_min_gap(geom.feet, settings.foot_clearance)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -56,6 +113,7 @@ class Geometry:
     total_mass: float
     standing_height: float
     foot_half_size: np.ndarray
+    feet: gait.FootGeometry
 
 
 @functools.lru_cache(maxsize=4)
@@ -72,6 +130,7 @@ def _geometry_cached(robot: Robot) -> Geometry:
         total_mass=float(robot.total_mass),
         standing_height=float(robot.standing_height),
         foot_half_size=f32(robot.foot_half_size),
+        feet=foot_geometry(robot, 0.0),
     )
 
 
@@ -239,12 +298,127 @@ def step(geom: Geometry, state: WalkerState, q) -> tuple[WalkerState, WalkerObs]
     return new_state, obs
 
 
+# -- the zero-moment point of the cart-table model ------------------------------
+
+GRAVITY = 9.81
+
+
+class ComFilter(NamedTuple):
+    """A critically damped second-order low-pass of the CoM: ``pos[3]``,
+    ``vel[3]`` (world, m and m/s)."""
+
+    pos: jax.Array
+    vel: jax.Array
+
+
+def com_filter_init(com) -> ComFilter:
+    com = jnp.asarray(com, jnp.float32)
+    return ComFilter(pos=com, vel=jnp.zeros_like(com))
+
+
+def com_filter_step(f: ComFilter, com, omega: float) -> tuple[ComFilter, jax.Array]:
+    """One control step of ``c_f'' = omega^2 (c - c_f) - 2 omega c_f'``.
+
+    Returns the new filter and the filtered CoM's acceleration ``[3]`` (m/s^2),
+    exact for the filter (no differencing of the walker's CoM, whose speed
+    jumps at every touch-down: docs/decisions.md, "A ZMP that means
+    something").
+    """
+    acc = omega**2 * (com - f.pos) - 2.0 * omega * f.vel
+    vel = f.vel + DT * acc  # semi-implicit Euler: stable for omega * DT < 2
+    return ComFilter(pos=f.pos + DT * vel, vel=vel), acc
+
+
+def zmp(com, acc):
+    """Cart-table ZMP ``p = c - (c_z / g) c''`` on the floor, ``[2]`` (x, y)."""
+    return com[:2] - (com[2] / GRAVITY) * acc[:2]
+
+
+def _box_distance(d, half):
+    e = jnp.maximum(jnp.abs(d) - half, 0.0)
+    return jnp.sqrt(jnp.sum(e * e, axis=-1))
+
+
+def distance_outside_support(p, support, other, double, half, iters: int = 24):
+    """How far (m) the point ``p[2]`` lies outside the support polygon.
+
+    ``support[2]`` and ``other[2]`` are the sole centres (the soles are level,
+    axis-aligned rectangles of half size ``half[2]``); in double support
+    (``double``) the polygon is the convex hull of both rectangles, the
+    Minkowski sum of one rectangle and the segment between the centres, so the
+    distance is ``min_t |p - c(t)|_box`` over that segment (convex in ``t``:
+    a ternary search of ``iters`` steps).
+    """
+    seg = other - support
+
+    def dist(t):
+        return _box_distance(p - support - t * seg, half)
+
+    def narrow(_, lohi):
+        lo, hi = lohi
+        a, b = lo + (hi - lo) / 3.0, hi - (hi - lo) / 3.0
+        left_is_lower = dist(a) < dist(b)
+        return jnp.where(left_is_lower, lo, a), jnp.where(left_is_lower, b, hi)
+
+    lo, hi = jax.lax.fori_loop(
+        0, iters, narrow, (jnp.zeros((), jnp.float32), jnp.ones((), jnp.float32))
+    )
+    hull = jnp.minimum(dist(0.5 * (lo + hi)), jnp.minimum(dist(0.0), dist(1.0)))
+    return jnp.where(double, hull, dist(0.0))
+
+
+class WalkCarry(NamedTuple):
+    """What a walk carries from one control step to the next."""
+
+    osc: oscillator.OscillatorState
+    walker: WalkerState
+    com_filter: ComFilter
+
+
+class WalkStep(NamedTuple):
+    """One control step of a genome's walk: joint targets ``q[12]``, neuron
+    outputs ``y[12]``, the walker's ``obs``, the ZMP ``zmp[2]`` (x, y, world)
+    and its distance outside the support polygon ``zmp_outside`` (m)."""
+
+    q: jax.Array
+    y: jax.Array
+    obs: WalkerObs
+    zmp: jax.Array
+    zmp_outside: jax.Array
+
+
+def walk_start(geom: Geometry, settings: WalkSettings, mu) -> WalkCarry:
+    """The oscillator's start state, the walker standing on its start pose."""
+    osc0 = oscillator.default_state()
+    q0 = gait.leg_targets(
+        oscillator.output(osc0.x), mu, settings.reading, feet(geom, settings)
+    )
+    walker0 = init(geom, q0)
+    com0 = walker0.trunk + leg_kinematics(geom, q0).com
+    return WalkCarry(osc=osc0, walker=walker0, com_filter=com_filter_init(com0))
+
+
+def walk_step(geom: Geometry, settings: WalkSettings, osc_params, W, mu, carry):
+    """One 0.01 s control step: oscillator -> joint targets (reading, crossing
+    rule) -> walker -> ZMP. Returns ``(carry, WalkStep)``."""
+    osc_state, y = oscillator.step_control(W, osc_params, carry.osc)
+    q = gait.leg_targets(y, mu, settings.reading, feet(geom, settings))
+    walker, obs = step(geom, carry.walker, q)
+    com_filter, acc = com_filter_step(carry.com_filter, obs.com, settings.omega)
+    p = zmp(com_filter.pos, acc)
+    double = obs.swing[2] <= settings.double_support_height
+    half = geom.foot_half_size[:2]
+    outside = distance_outside_support(p, obs.anchor[:2], obs.swing[:2], double, half)
+    new = WalkCarry(osc=osc_state, walker=walker, com_filter=com_filter)
+    return new, WalkStep(q=q, y=y, obs=obs, zmp=p, zmp_outside=outside)
+
+
 class WalkTrace(NamedTuple):
     """A whole walk of one genome, for plots: per-step arrays ``[T, ...]``.
 
     q[T, 12] joint targets, y[T, 12] neuron outputs, joints[T, 2, 6, 3] joint
-    positions and sole[T, 2, 3] sole centres in the world, plus the fields of
-    ``WalkerObs``.
+    positions and sole[T, 2, 3] sole centres in the world, the fields of
+    ``WalkerObs``, zmp[T, 2] and zmp_outside[T] (``WalkStep``).
     """
 
     q: jax.Array
@@ -252,36 +426,41 @@ class WalkTrace(NamedTuple):
     joints: jax.Array
     sole: jax.Array
     obs: WalkerObs
+    zmp: jax.Array
+    zmp_outside: jax.Array
 
 
-def simulate_walk(genes, n_steps: int = 600, osc=None, robot=None) -> WalkTrace:
-    """Walk one genome for ``n_steps`` control steps and keep the trajectory."""
+def simulate_walk(
+    genes, n_steps: int = 600, osc=None, robot=None, settings=None
+) -> WalkTrace:
+    """Walk one genome for ``n_steps`` control steps and keep the trajectory.
+
+    ``settings``: a :class:`WalkSettings` (default: ``WalkSettings()``).
+    """
     geom = geometry(robot)
     osc = oscillator.default_params() if osc is None else osc
-    return _simulate_walk(geom, jnp.asarray(genes, jnp.float32), n_steps, osc)
+    settings = WalkSettings() if settings is None else settings
+    feet(geom, settings)  # a ConfigError here, not while tracing
+    return _simulate_walk(geom, jnp.asarray(genes, jnp.float32), n_steps, osc, settings)
 
 
-@partial(jax.jit, static_argnums=(0, 2))
-def _simulate_walk(geom, genes, n_steps, osc):
+@partial(jax.jit, static_argnums=(0, 2, 4))
+def _simulate_walk(geom, genes, n_steps, osc, settings):
     W, mu = genome.decode(genes)
-    state0 = oscillator.default_state()
-    q0 = gait.leg_targets(oscillator.output(state0.x), mu)
-    carry0 = (state0, init(geom, q0))
 
     def body(carry, _):
-        osc_state, walker = carry
-        osc_state, y = oscillator.step_control(W, osc, osc_state)
-        q = gait.leg_targets(y, mu)
-        walker, obs = step(geom, walker, q)
-        kin = leg_kinematics(geom, q)
-        world = walker.trunk
-        return (osc_state, walker), WalkTrace(
-            q=q,
-            y=y,
+        carry, out = walk_step(geom, settings, osc, W, mu, carry)
+        kin = leg_kinematics(geom, out.q)
+        world = carry.walker.trunk
+        return carry, WalkTrace(
+            q=out.q,
+            y=out.y,
             joints=kin.joints + world[None, None, :],
             sole=kin.sole + world[None, :],
-            obs=obs,
+            obs=out.obs,
+            zmp=out.zmp,
+            zmp_outside=out.zmp_outside,
         )
 
-    _, trace = jax.lax.scan(body, carry0, None, length=n_steps)
+    _, trace = jax.lax.scan(body, walk_start(geom, settings, mu), None, length=n_steps)
     return trace

@@ -16,9 +16,7 @@ import argparse
 import os
 from pathlib import Path
 
-import jax
-
-from cpgevo import config, evolution
+from cpgevo import config, evolution, jaxcache
 
 HERE = Path(__file__).resolve().parent
 CONFIG = HERE / "evolve_structure.toml"
@@ -64,9 +62,7 @@ def main(
 
 
 if __name__ == "__main__":
-    jax.config.update(
-        "jax_compilation_cache_dir", os.path.expanduser("~/.cache/cpgevo/jax")
-    )
+    jaxcache.setup()
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", default="runs/structure", help="run folder")
     parser.add_argument("--config", default=str(CONFIG), help="TOML config")

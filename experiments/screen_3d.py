@@ -5,11 +5,11 @@ only (Sections III-IV); this script asks how our 2-D-evolved genomes do on the
 MJX humanoid, and then (step 2, an *extra*, labelled as such everywhere it is
 reported) refines them with the SSGA using a fitness measured in MJX.
 
-1. ``screen``: candidate genomes (the ``best.json`` of run folders, the top-K
-   of their checkpointed final populations by 2-D fitness, genes files, the
-   paper's Table IV) walk in MJX for ``seconds`` with the arms held at 0, all
-   in one vmapped rollout; ranked by time to the first fall, then falls, then
-   forward distance. Writes ``screening.json`` / ``screening.md``.
+1. ``cpgevo.screen.screen`` (the package's screening, ``cpgevo screen``):
+   candidate genomes (the ``best.json`` of run folders, the top-K of their
+   checkpointed final populations, genes files, the paper's Table IV) walk in
+   MJX for ``seconds`` with the arms held at 0, all in one vmapped rollout.
+   Writes ``screening.json`` / ``screening.md``.
 2. ``refine``: ``cpgevo.ssga`` (its pure ``init`` / ``generation``) with an
    MJX fitness (:func:`fitness_3d`), the population seeded with the screened
    candidates plus mutants, ``k`` children per generation evaluated as one
@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 import time
 from pathlib import Path
@@ -36,172 +35,17 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cpgevo import checkpoint, genome, humanoid, ssga
+from cpgevo import genome, humanoid, jaxcache, screen, ssga
 from cpgevo.oscillator import CONTROL_PERIOD_S
+from cpgevo.screen import evaluate_padded, make_evaluator
 
 DT = CONTROL_PERIOD_S
 DESIRED_SPEED = 0.1  # m/s, the paper's desired walking speed (Table III)
 DISTANCE_WEIGHT = 0.2  # of the forward term in fitness_3d
 
 
-# -- candidates ----------------------------------------------------------------
-
-
-def _genes_file(path: Path) -> np.ndarray:
-    data = json.loads(Path(path).read_text())
-    if isinstance(data, dict):
-        data = data["genes"]
-    arr = np.asarray(data, np.float32)
-    if arr.shape != (genome.N_GENES,):
-        raise ValueError(f"{path}: expected {genome.N_GENES} genes, got {arr.shape}")
-    return arr
-
-
-def _population(run_dir: Path):
-    """``[(member_name, genes[N, G], fitness[N])]`` of the newest checkpoint."""
-    ck = run_dir / "checkpoints"
-    if not ck.is_dir():
-        return []
-    _, tree, _, _ = checkpoint.restore(ck)
-    genes, fit = np.asarray(tree["genes"]), np.asarray(tree["fitness"])
-    if genes.ndim == 2:
-        return [("", genes, fit)]
-    names = [str(i) for i in range(genes.shape[0])]
-    cfg = run_dir / "config.json"
-    if cfg.is_file():  # a sweep: members in config order
-        runs = json.loads(cfg.read_text()).get("runs", [])
-        if len(runs) == genes.shape[0]:
-            names = [r.get("name", str(i)) for i, r in enumerate(runs)]
-    return [(names[i], genes[i], fit[i]) for i in range(genes.shape[0])]
-
-
-def collect_candidates(
-    run_dirs=(), genes_files=(), top_k: int = 8, paper: bool = True, min_dist=1e-3
-):
-    """``[{"label", "source", "fitness_2d", "genes"}]``, duplicates dropped.
-
-    From each run folder: ``best.json`` (a sweep's per-member ``*/best.json``
-    too) and the ``top_k`` of every checkpointed population by 2-D fitness.
-    """
-    out = []
-
-    def add(label, source, genes, fit2d=None):
-        genes = np.asarray(genes, np.float32)
-        if not np.all(np.isfinite(genes)):
-            return
-        for c in out:
-            if np.max(np.abs(c["genes"] - genes)) < min_dist:
-                return
-        out.append(
-            {
-                "label": label,
-                "source": source,
-                "fitness_2d": None if fit2d is None else float(fit2d),
-                "genes": genes,
-            }
-        )
-
-    for rd in map(Path, run_dirs):
-        for best in sorted([rd / "best.json", *rd.glob("runs/*/best.json")]):
-            if best.is_file():
-                data = json.loads(best.read_text())
-                member = best.parent.name if best.parent != rd else ""
-                label = f"{rd.name}/{member}" if member else rd.name
-                add(f"{label}:best", str(best), data["genes"], data.get("fitness"))
-        for name, genes, fit in _population(rd):
-            order = np.argsort(np.where(np.isfinite(fit), fit, np.inf))
-            taken = 0
-            for rank, i in enumerate(order):
-                if taken >= top_k:
-                    break
-                n0 = len(out)
-                label = f"{rd.name}{'/' + name if name else ''}:pop#{rank}"
-                add(label, str(rd / "checkpoints"), genes[i], fit[i])
-                taken += len(out) > n0
-    for gf in map(Path, genes_files):
-        data = json.loads(gf.read_text())
-        fit = data.get("fitness") if isinstance(data, dict) else None
-        add(gf.stem, str(gf), _genes_file(gf), fit)
-    if paper:
-        add("paper Table IV", "genome.paper_genome()", genome.paper_genome())
-    return out
-
-
-# -- the 3-D evaluation ------------------------------------------------------------
-
-
-def make_evaluator(
-    seconds: float,
-    env_config: humanoid.HumanoidConfig | None = None,
-    keyed: bool = False,
-):
-    """A jitted ``f(genes[B, 53]) -> metrics`` of B robots walking ``seconds``.
-
-    Arms held at 0; the env resets a fallen robot and the gait goes on, so
-    ``falls`` counts every fall. Metrics per robot: ``falls``,
-    ``first_fall_s`` (``seconds`` if none), ``mean_time_to_fall_s`` (time of the
-    last fall / falls; ``seconds`` if none), ``distance_m`` (root x travelled,
-    summed over resets, as ``humanoid.rollout``), ``forward_m`` (root x at the
-    first fall, or at the end, minus the start), ``lateral_m`` (|y| there).
-    The whole batch is one ``lax.scan`` of ``env.step``, vmapped.
-
-    ``keyed``: ``f(genes, keys)`` with a reset key per robot (for
-    ``env_config.init_noise > 0``); otherwise every robot resets with key 0.
-    """
-    env = humanoid.HumanoidEnv(env_config)
-    n = max(1, int(round(seconds / DT)))
-    t_end = jnp.float32(n * DT)
-
-    def one(genes, key):
-        s0 = env.reset(key, genes)
-        p0 = s0.data.qpos[:3]
-
-        def body(c, _):
-            s, acc = c
-            x_before = s.data.qpos[0]
-            s = env.step(s, jnp.zeros(4, jnp.float32))
-            m = s.metrics
-            fell = m["fell"]
-            first = fell & (acc["falls"] == 0)
-            up = acc["falls"] == 0
-            acc = {
-                "falls": acc["falls"] + fell.astype(jnp.int32),
-                "first_fall_s": jnp.where(first, s.time, acc["first_fall_s"]),
-                "last_fall_s": jnp.where(fell, s.time, acc["last_fall_s"]),
-                "distance_m": acc["distance_m"] + (m["torso_pos"][0] - x_before),
-                # Where the robot was before its first fall (the falling step
-                # itself included: its metrics precede the reset).
-                "pos_up": jnp.where(up, m["torso_pos"], acc["pos_up"]),
-            }
-            return (s, acc), None
-
-        acc0 = {
-            "falls": jnp.zeros((), jnp.int32),
-            "first_fall_s": t_end,
-            "last_fall_s": jnp.zeros((), jnp.float32),
-            "distance_m": jnp.zeros((), jnp.float32),
-            "pos_up": s0.metrics["torso_pos"],
-        }
-        (_, acc), _ = jax.lax.scan(body, (s0, acc0), None, length=n)
-        falls = acc["falls"]
-        return {
-            "falls": falls,
-            "first_fall_s": acc["first_fall_s"],
-            "mean_time_to_fall_s": jnp.where(
-                falls > 0, acc["last_fall_s"] / jnp.maximum(falls, 1), t_end
-            ),
-            "distance_m": acc["distance_m"],
-            "forward_m": acc["pos_up"][0] - p0[0],
-            "lateral_m": jnp.abs(acc["pos_up"][1] - p0[1]),
-        }
-
-    if keyed:
-        return jax.jit(jax.vmap(one)), float(n * DT)
-
-    def unkeyed(genes):
-        return jax.vmap(lambda g: one(g, jax.random.key(0)))(genes)
-
-    return jax.jit(unkeyed), float(n * DT)
+# The screening (candidates, MJX and MuJoCo C rollouts, the correlation) lives
+# in cpgevo.screen (`cpgevo screen`); this script adds the 3-D refinement.
 
 
 def robustness(genes, seconds: float, n: int, noise: float, seed: int = 0) -> dict:
@@ -227,21 +71,6 @@ def robustness(genes, seconds: float, n: int, noise: float, seed: int = 0) -> di
     }
 
 
-def evaluate_padded(f, genes: np.ndarray, batch: int) -> dict:
-    """Run ``f`` over ``genes[M, 53]`` in batches of exactly ``batch`` (the last
-    padded with copies), so one compiled shape serves every call."""
-    genes = np.asarray(genes, np.float32)
-    parts = []
-    for i in range(0, len(genes), batch):
-        g = genes[i : i + batch]
-        pad = batch - len(g)
-        if pad:
-            g = np.concatenate([g, np.repeat(g[-1:], pad, 0)])
-        r = jax.device_get(f(jnp.asarray(g)))
-        parts.append({k: np.asarray(v)[: batch - pad] for k, v in r.items()})
-    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
-
-
 def fitness_3d(metrics: dict, seconds: float) -> jax.Array:
     """The 3-D fitness, lower is better::
 
@@ -265,62 +94,22 @@ def _terms(metrics: dict):
     return jnp.stack([jnp.asarray(metrics[k], jnp.float32) for k in TERMS], -1)
 
 
-# -- 1. screening ------------------------------------------------------------------
+# -- validation tables ------------------------------------------------------------
 
 
 def _rank(rows):
     return sorted(rows, key=lambda r: (-r["first_fall_s"], r["falls"], -r["forward_m"]))
 
 
-def screen(candidates, seconds: float, batch: int, out_dir, evaluator=None) -> list:
-    """Walk every candidate for ``seconds`` (arms frozen at 0); ranked rows,
-    also written to ``out_dir/screening.json`` and ``screening.md``."""
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    f, s = evaluator or make_evaluator(seconds)
-    genes = np.stack([c["genes"] for c in candidates])
-    t0 = time.time()
-    m = evaluate_padded(f, genes, batch)
-    wall = time.time() - t0
-    fit = np.asarray(fitness_3d(m, s))
-    rows = []
-    for i, c in enumerate(candidates):
-        rows.append(
-            {
-                "label": c["label"],
-                "source": c["source"],
-                "fitness_2d": c["fitness_2d"],
-                "fitness_3d": float(fit[i]),
-                **{k: float(np.asarray(m[k])[i]) for k in m},
-                "genes": c["genes"].tolist(),
-            }
-        )
-        rows[-1]["falls"] = int(rows[-1]["falls"])
-    rows = _rank(rows)
-    for r, row in enumerate(rows):
-        row["rank"] = r + 1
-    record = {
-        "seconds": s,
-        "arms": "frozen at 0",
-        "n_candidates": len(rows),
-        "wall_s": round(wall, 1),
-        "rows": rows,
-    }
-    (out / "screening.json").write_text(json.dumps(record, indent=1) + "\n")
-    (out / "screening.md").write_text(screening_table(rows, s) + "\n")
-    return rows
-
-
-def screening_table(rows, seconds: float, top: int | None = None) -> str:
+def validation_table(rows, seconds: float, top: int | None = None) -> str:
     lines = [
-        f"| rank | genome | 2-D fitness | first fall (s) | falls in {seconds:g} s "
+        f"| rank | genome | first fall (s) | falls in {seconds:g} s "
         "| mean time to fall (s) | forward before 1st fall (m) | distance (m) |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- |",
+        "| --- | --- | --- | --- | --- | --- | --- |",
     ]
     for r in rows[:top]:
-        f2 = "-" if r["fitness_2d"] is None else f"{r['fitness_2d']:.4f}"
         lines.append(
-            f"| {r['rank']} | {r['label']} | {f2} | {r['first_fall_s']:.2f} | "
+            f"| {r['rank']} | {r['label']} | {r['first_fall_s']:.2f} | "
             f"{r['falls']} | {r['mean_time_to_fall_s']:.2f} | "
             f"{r['forward_m']:+.3f} | {r['distance_m']:+.3f} |"
         )
@@ -469,8 +258,7 @@ def validate(entries, seconds: float, batch: int, out_dir, evaluator=None) -> li
     wall = time.time() - t0
     rows = []
     for i, e in enumerate(entries):
-        row = {"label": e["label"], "source": e.get("source", ""),
-               "fitness_2d": e.get("fitness_2d")}  # fmt: skip
+        row = {"label": e["label"], "source": e.get("source", "")}
         row.update({k: float(np.asarray(m[k])[i]) for k in m})
         row["falls"] = int(row["falls"])
         row["genes"] = genes[i].tolist()
@@ -481,7 +269,7 @@ def validate(entries, seconds: float, batch: int, out_dir, evaluator=None) -> li
     record = {"seconds": s, "arms": "frozen at 0", "wall_s": round(wall, 1),
               "rows": rows}  # fmt: skip
     (out / "validation.json").write_text(json.dumps(record, indent=1) + "\n")
-    (out / "validation.md").write_text(screening_table(rows, s) + "\n")
+    (out / "validation.md").write_text(validation_table(rows, s) + "\n")
     return rows
 
 
@@ -517,19 +305,19 @@ def main(argv=None) -> int:
         help="read screening.json / refine.json from --out and only validate",
     )  # fmt: skip
     a = p.parse_args(argv)
-    jax.config.update(
-        "jax_compilation_cache_dir", os.path.expanduser("~/.cache/cpgevo/jax")
-    )
+    jaxcache.setup()
     t0 = time.time()
     if a.validate_only:
         _validate_main(a)
         print(f"total {time.time() - t0:.1f} s wall", file=sys.stderr)
         return 0
-    cands = collect_candidates(a.runs, a.genes, a.top_k)
+    cands = screen.collect_candidates(a.runs, a.genes, a.top_k)
     print(f"{len(cands)} candidates", file=sys.stderr)
     ev = make_evaluator(a.seconds)
-    rows = screen(cands, a.seconds, a.batch, a.out, ev)
-    print(screening_table(rows, ev[1], top=20))
+    settings = screen.ScreenSettings(a.seconds, a.batch, physics=("mjx",))
+    record = screen.screen(cands, settings, a.out)
+    rows = record["rows"]
+    print(screen.screening_table(record, top=20))
     print(f"screening: {time.time() - t0:.1f} s wall", file=sys.stderr)
     if not a.no_refine:
         seeds = np.asarray([r["genes"] for r in rows[: a.n_seeds]], np.float32)
@@ -560,13 +348,13 @@ def _validate_main(a) -> None:
         for i, r in enumerate(json.loads(ref.read_text())["top"]):
             entries.append({"label": f"refined#{i}", "source": "3-D refinement",
                             "genes": r["genes"]})  # fmt: skip
-    keep = [r for r in scr["rows"] if r["falls"] == 0]
+    keep = [r for r in scr["rows"] if r["mjx"]["falls"] == 0]
     keep += [r for r in scr["rows"]
              if r["label"] in ("walking_genome", "paper Table IV")]  # fmt: skip
     entries += keep
     ev = make_evaluator(a.validate_seconds)
     rows = validate(entries, a.validate_seconds, a.batch, out, ev)
-    print(screening_table(rows, ev[1]))
+    print(validation_table(rows, ev[1]))
     best = rows[0]
     (out / "best_validated.json").write_text(
         json.dumps(

@@ -1,7 +1,5 @@
 """Tests of the arm-balance network (Eqs. 15-20)."""
 
-import os
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -10,9 +8,6 @@ import pytest
 from cpgevo import balance
 from cpgevo.errors import ConfigError
 
-jax.config.update(
-    "jax_compilation_cache_dir", os.path.expanduser("~/.cache/cpgevo/jax")
-)
 jax.config.update("jax_numpy_rank_promotion", "raise")
 
 
@@ -210,14 +205,9 @@ def test_config_errors(changes):
 
 
 def _experiment():
-    import importlib.util
-    from pathlib import Path
+    from cpgevo import balance_run
 
-    path = Path(__file__).resolve().parents[1] / "experiments" / "balance_3d.py"
-    spec = importlib.util.spec_from_file_location("balance_3d", path)
-    exp = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(exp)
-    return exp
+    return balance_run
 
 
 def test_experiment_analysis_on_a_synthetic_gait():
@@ -260,7 +250,7 @@ def test_experiment_analysis_on_a_synthetic_gait():
 
 @pytest.mark.slow
 def test_balance_experiment_tiny(tmp_path):
-    """experiments/balance_3d.py end to end with a tiny budget (MJX compile)."""
+    """cpgevo.balance_run end to end with a tiny budget (MJX compile)."""
     import json
     from pathlib import Path
 

@@ -314,3 +314,71 @@ def test_sigkill_while_writing_checkpoint(tmp_path):
     assert res.status == "finished"
     assert not list(ck.glob("*.partial-*"))
     assert_same_run(tmp_path / "a", out)
+
+
+# --- memory and a corrupt best.json ---------------------------------------------
+
+
+def test_huge_population_is_refused_before_anything_is_written(tmp_path, capsys):
+    from cpgevo import cli
+
+    cfg = tiny(evolution={"population": 300_000_000})
+    with pytest.raises(ConfigError, match="the largest population that fits is about"):
+        run(cfg, tmp_path / "r")  # arithmetic only: nothing is allocated
+    sweep = config.sweep_from_dict(cfg, {"runs": [{"name": "a"}, {"name": "b"}]})
+    with pytest.raises(ConfigError, match="300,000,000 x 2 runs needs about"):
+        evolution.run_sweep(sweep, tmp_path / "s", progress=False, evaluator=toy)
+    toml = tmp_path / "huge.toml"
+    toml.write_text("[evolution]\npopulation = 300000000\n")
+    out = tmp_path / "cli"
+    assert cli.main(["evolve", "--config", str(toml), "--out", str(out)]) == 2
+    (line,) = capsys.readouterr().err.splitlines()
+    assert line.startswith("cpgevo: error: evolution.population = 300,000,000 needs")
+    assert not any(p.exists() for p in (tmp_path / "r", tmp_path / "s", out))
+
+
+def test_memory_estimate_scales_with_population_and_runs(monkeypatch):
+    monkeypatch.setattr(evolution, "available_memory", lambda: 8 * 2**30)
+    for name in config.PRESETS:  # N <= 5000: far below
+        evolution.check_memory(config.preset(name))
+    here = os.path.dirname(__file__)
+    toml = os.path.join(here, "..", "experiments", "sweep_weights.toml")
+    evolution.check_memory(config.load_sweep(toml).base, 5)
+    cfg = tiny(evolution={"population": 1_000_000})
+    evolution.check_memory(cfg)  # about 2.9 GiB
+    with pytest.raises(ConfigError, match=r"x 4 runs .* fits x 4 runs is about"):
+        evolution.check_memory(cfg, n_runs=4)
+    monkeypatch.setattr(evolution, "available_memory", lambda: None)
+    evolution.check_memory(cfg, n_runs=1000)  # unknown: no check
+
+
+@pytest.mark.parametrize("content", ["{torn", "[1, 2]", '{"fitness": 1}'])
+def test_corrupt_best_json_is_shown_around_and_rebuilt_by_resume(tmp_path, content):
+    d = tmp_path / "r"
+    run(tiny(), d)
+    good = json.loads((d / "best.json").read_text())
+    (d / "best.json").write_text(content)
+    text = evolution.describe(d)
+    assert "generation 30 of 30" in text and "checkpoints [20, 30]" in text
+    assert "best fitness so far" in text and "not finished" not in text
+    assert f"best.json is {'unreadable' if content == '{torn' else 'malformed'}" in text
+    assert f"`cpgevo resume {d}` rebuilds it from the latest checkpoint" in text
+    res = again(d)
+    assert res.status == "finished" and res.generation == 30
+    assert json.loads((d / "best.json").read_text()) == good
+
+
+def test_corrupt_member_best_json_points_to_the_sweep(tmp_path):
+    kw = dict(progress=False, evaluator=toy, log=lambda s: None)
+    s = tmp_path / "s"
+    evolution.run_sweep(sweep_cfg(), s, **kw)
+    member = s / "runs" / "speed"
+    good = (member / "best.json").read_text()
+    (member / "best.json").write_text("")
+    (s / "summary.json").write_text("{")
+    assert f"`cpgevo resume {s}` rebuilds it" in evolution.describe(member)
+    text = evolution.describe(s)
+    assert "summary.json is unreadable" in text and "speed: " in text
+    assert evolution.resume(s, **kw).status == "finished"
+    assert (member / "best.json").read_text() == good
+    assert "speed: best" in evolution.describe(s)

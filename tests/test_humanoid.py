@@ -4,9 +4,13 @@ agreement with MuJoCo C, and the guard against the LAPACK deadlock."""
 from __future__ import annotations
 
 import os
+import queue
 import subprocess
 import sys
 import textwrap
+import threading
+import time
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -16,10 +20,6 @@ import pytest
 
 from cpgevo import gait, genome, humanoid, oscillator
 from cpgevo.errors import ConfigError
-
-jax.config.update(
-    "jax_compilation_cache_dir", os.path.expanduser("~/.cache/cpgevo/jax")
-)
 
 N_COMPARE = 300  # control cycles (3 s) of the MJX-vs-C comparison
 
@@ -37,6 +37,12 @@ def step(env):
 @pytest.fixture(scope="module")
 def state0(env):
     return jax.jit(env.reset)(jax.random.key(0))
+
+
+@pytest.fixture(scope="module")
+def rollout20(env):
+    """Jitted, vmapped: 20 control cycles with traces (compiled once here)."""
+    return humanoid.make_rollout(env, 20, trace=True)
 
 
 @pytest.fixture(scope="module")
@@ -200,13 +206,12 @@ def test_fall_thresholds(env, state0):
     assert bool(fallen(nan))
 
 
-def test_vmap_over_genes_and_rollout_summary(env):
+def test_vmap_over_genes_and_rollout_summary(env, rollout20):
     n = 2
     genes = jnp.stack([genome.paper_genome()] * n)
     genes = genes.at[1, 50:].set(0.8)  # smaller gains for the second robot
     states = jax.vmap(env.reset)(jax.random.split(jax.random.key(1), n), genes)
-    run = humanoid.make_rollout(env, 20, trace=True)
-    final, _, summary, traces = run(states, None)
+    final, _, summary, traces = rollout20(states, None)
     assert summary["falls"].shape == (n,)
     assert summary["tilt_rms"].shape == (n, 2)
     assert traces["qpos"].shape == (n, 20, env.mj_model.nq)
@@ -220,6 +225,20 @@ def test_vmap_over_genes_and_rollout_summary(env):
     np.testing.assert_allclose(
         summary["tilt_rms"], np.sqrt((traces["tilt"] ** 2).mean(axis=1)), atol=1e-5
     )
+
+
+def test_rollout_compiles_once(env, rollout20):
+    """Calling a rollout again with the state it returned reuses its compile.
+
+    The reset state once mixed committed leaves (``mjx.put_data``'s standing
+    data) with uncommitted ones, and the rollout returns all of them
+    committed: every second call compiled again (a minute on a slow CPU).
+    """
+    states = jax.vmap(env.reset)(jax.random.split(jax.random.key(1), 2))
+    out = rollout20(states, None)
+    assert jax.tree.structure(out[0]) == jax.tree.structure(states)
+    rollout20(out[0], None)
+    assert rollout20._cache_size() == 1
 
 
 # -- MJX against MuJoCo C ------------------------------------------------------
@@ -306,43 +325,110 @@ def test_guard_detects_the_hazard(env):
 
 _GUARD_SCRIPT = textwrap.dedent(
     """
-    import os, sys, time
+    import time
+    from cpgevo import jaxcache
+    jaxcache.setup()
     import jax
-    jax.config.update(
-        "jax_compilation_cache_dir", os.path.expanduser("~/.cache/cpgevo/jax")
-    )
     from cpgevo import humanoid
     env = humanoid.HumanoidEnv()
     for batch in (1, 16, 64):
         run = humanoid.make_rollout(env, 20)
         keys = jax.random.split(jax.random.key(0), batch)
         states = jax.vmap(env.reset)(keys)
-        for _ in range(3):  # the deadlock came after the first call
+        for i in range(3):  # the deadlock came after the first call
+            start = time.perf_counter()
             out = run(states, None)
             jax.block_until_ready(out)
             states = out[0]
+            print("call", batch, i, time.perf_counter() - start, flush=True)
         print("ok", batch, flush=True)
     """
 )
+# A hang: no output and under 1 s of CPU for _IDLE_S (a compile keeps a core
+# busy; a deadlocked pool waits), or a call after a batch's first taking more
+# than _SLOWER times that first call (which compiled) plus _IDLE_S.
+_IDLE_S = 60.0
+_SLOWER = 10.0
+
+
+def _cpu_seconds(pid: int) -> float | None:
+    """User + system CPU time of a running process (Linux), None elsewhere."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return None
+    fields = stat.rsplit(")", 1)[1].split()  # after "pid (comm)"
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _watch(proc: subprocess.Popen) -> list[str]:
+    """The child's stdout lines until it exits; kills it and fails on a hang."""
+    lines: queue.Queue[str | None] = queue.Queue()
+
+    def read():
+        for line in proc.stdout:
+            lines.put(line.rstrip("\n"))
+        lines.put(None)
+
+    threading.Thread(target=read, daemon=True).start()
+    out, limit = [], None  # limit: s allowed for the next line, None: a compile
+    last_line = last_busy = time.monotonic()
+    cpu = _cpu_seconds(proc.pid)
+    while True:
+        try:
+            line = lines.get(timeout=1.0)
+        except queue.Empty:
+            line = ""
+        now = time.monotonic()
+        if line is None:
+            return out
+        if line:
+            out.append(line)
+            last_line = now
+            words = line.split()
+            if words[0] == "call" and words[2] == "0":
+                limit = _SLOWER * float(words[3]) + _IDLE_S
+            elif words[0] == "ok":
+                limit = None
+            continue
+        used = _cpu_seconds(proc.pid)
+        if used is None or cpu is None or used - cpu >= 1.0:
+            last_busy, cpu = now, used
+        idle = now - max(last_line, last_busy) > _IDLE_S
+        if idle or (limit is not None and now - last_line > limit):
+            proc.kill()
+            proc.wait()
+            pytest.fail(f"MJX rollout hung (deadlock?) after {out!r}")
 
 
 @pytest.mark.slow
-def test_offered_batches_do_not_deadlock():
+def test_offered_batches_do_not_deadlock(tmp_path):
     """Batches 1, 16, 64 with the default physics, three calls each, in a
-    subprocess with a timeout (a deadlock would hang, not fail)."""
+    subprocess (a deadlock would hang, not fail).
+
+    No fixed total time: the compiles dominate, and a slow 2-core CI machine
+    spent a minute or more on each (it once ran past a 420 s total without
+    any deadlock). The child prints a line per call and the parent watches
+    progress instead (``_watch``): the child must keep printing or using CPU
+    (a compile keeps a core busy, a deadlocked thread pool waits), and once
+    a batch's first call has compiled, each further call must come within a
+    multiple of that first call's time (it runs the same compiled code).
+    """
     env_vars = dict(os.environ, XLA_FLAGS=os.environ.get("XLA_FLAGS", ""))
-    try:
-        proc = subprocess.run(
+    # stderr to a file: a full pipe nobody reads would block the child.
+    with open(tmp_path / "stderr.txt", "w+") as err:
+        proc = subprocess.Popen(
             [sys.executable, "-c", _GUARD_SCRIPT],
-            capture_output=True,
+            stdout=subprocess.PIPE,
+            stderr=err,
             text=True,
-            timeout=420,
             env=env_vars,
         )
-    except subprocess.TimeoutExpired as err:
-        pytest.fail(f"MJX rollout hung (deadlock?): {err.stdout!r}")
-    assert proc.returncode == 0, proc.stderr[-2000:]
-    done = [line for line in proc.stdout.splitlines() if line.startswith("ok")]
+        out = _watch(proc)
+        proc.wait()
+        err.seek(0)
+        assert proc.returncode == 0, err.read()[-2000:]
+    done = [line for line in out if line.startswith("ok")]
     assert done == ["ok 1", "ok 16", "ok 64"]
 
 

@@ -2,15 +2,15 @@
 
 import ctypes.util
 import importlib.util
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from cpgevo import render
 from cpgevo.errors import ConfigError, CpgevoError
+from cpgevo.robot import DEFAULT_PATH
 
-ASSET = Path(__file__).resolve().parents[1] / "assets" / "humanoid.xml"
+ASSET = DEFAULT_PATH  # cpgevo/assets/humanoid.xml, package data
 
 _SMALL = """
 <mujoco>
@@ -167,3 +167,74 @@ def test_cli_render(tmp_path, capsys):
     assert (tmp_path / "rollout.mp4").stat().st_size > 0
     assert cli.main(["render", str(tmp_path / "missing.npz")]) == 2
     assert "not found" in capsys.readouterr().err
+
+
+# Run first in a subprocess: PyOpenGL then finds no libOSMesa, as on a machine
+# without libosmesa6 (nothing uninstalled). PyOpenGL does not fail at import:
+# it leaves the OSMesa functions null, and the first call raises
+# OpenGL.error.NullFunctionError (inside mujoco.Renderer).
+_NO_OSMESA = """
+import ctypes
+_load = ctypes.CDLL.__init__
+def _hide(self, name, *args, **kw):
+    if name and "OSMesa" in str(name):
+        raise OSError(f"{name}: cannot open shared object file: No such file")
+    _load(self, name, *args, **kw)
+ctypes.CDLL.__init__ = _hide
+"""
+
+
+def _run_without_osmesa(code: str, tmp_path, timeout=120):
+    import os
+    import subprocess
+    import sys
+
+    env = dict(os.environ, MUJOCO_GL="osmesa", PYOPENGL_PLATFORM="osmesa")
+    return subprocess.run(
+        [sys.executable, "-c", _NO_OSMESA + code], cwd=tmp_path, env=env,
+        capture_output=True, text=True, timeout=timeout,
+    )  # fmt: skip
+
+
+def test_missing_osmesa_is_one_clear_error(tmp_path):
+    proc = _run_without_osmesa(
+        "import numpy as np\n"
+        "from cpgevo import render, robot\n"
+        "from cpgevo.errors import CpgevoError\n"
+        "q = np.tile(robot.load_robot().mj_model.qpos0, (2, 1))\n"
+        "try:\n"
+        "    render.render_rollout(robot.DEFAULT_PATH, q, 'v.mp4', width=32, height=24)\n"
+        "except CpgevoError as err:\n"
+        "    print('ERROR', err)\n",
+        tmp_path,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "Traceback" not in proc.stderr
+    (line,) = proc.stdout.splitlines()
+    assert line.startswith("ERROR ") and "libosmesa6" in line and "MUJOCO_GL=egl" in line
+    assert not (tmp_path / "v.mp4").exists()
+
+
+@pytest.mark.slow
+def test_balance_without_osmesa_skips_only_the_video(tmp_path):
+    """`cpgevo balance` on a machine without libOSMesa: everything but the video,
+    one line saying why, exit 0 (MJX compile, cached)."""
+    import json
+
+    out = tmp_path / "bal"
+    argv = ["balance", "--paper", "--seconds", "0.5", "--robots", "1"]
+    argv += ["--no-baseline", "--out", str(out)]
+    proc = _run_without_osmesa(
+        f"import sys\nfrom cpgevo import cli\nsys.exit(cli.main({argv!r}))\n",
+        tmp_path,
+        timeout=900,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "Traceback" not in proc.stderr
+    (line,) = [x for x in proc.stdout.splitlines() if x.startswith("video")]
+    assert line.startswith("video: skipped") and "libosmesa6" in line
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["video"] is None and "libosmesa6" in summary["video_error"]
+    for name in ("fig10_learn", "fig11a_poincare", "fig11b_cobweb"):
+        assert (out / f"{name}.png").stat().st_size > 0
+    assert (out / "rollout.npz").is_file() and not (out / "video.mp4").exists()

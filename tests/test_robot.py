@@ -1,4 +1,4 @@
-"""Tests of cpgevo.robot: what it reads from assets/humanoid.xml, checked
+"""Tests of cpgevo.robot: what it reads from cpgevo/assets/humanoid.xml, checked
 against MuJoCo's own kinematics, and the model against docs/conventions.md."""
 
 from __future__ import annotations

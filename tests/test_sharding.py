@@ -168,14 +168,11 @@ def test_one_and_four_devices_give_the_same_run(tmp_path):
 
 BALANCE = textwrap.dedent(
     """
-    import importlib.util, json, os, sys
+    import json, os, sys
     os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=" + sys.argv[1]
     import jax
     jax.config.update("jax_compilation_cache_dir", sys.argv[3])
-    path = os.path.join(sys.argv[2], "experiments", "balance_3d.py")
-    spec = importlib.util.spec_from_file_location("balance_3d", path)
-    m = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(m)
+    from cpgevo import balance_run as m
     genes, _ = m.load_genes()
     tr = m.simulate(genes, 0.2, [0.01, 0.01, 0.0], seed=0, n_networks=2, devices=0)
     out = {k: tr[k].tolist() for k in ("qpos", "fell", "falls", "learning_rate")}

@@ -1,7 +1,5 @@
 """Tests of the SSGA operators (Eq. 14) against hand-computed cases."""
 
-import os
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -10,9 +8,6 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from cpgevo import ssga
-
-CACHE = os.path.expanduser("~/.cache/cpgevo/jax")
-jax.config.update("jax_compilation_cache_dir", CACHE)
 
 G = 53
 LOW = jnp.full((G,), -3.5, jnp.float32)

@@ -1,7 +1,8 @@
 """Figures. Each function takes arrays and a path and writes one PNG.
 
 ``gait`` holds the oscillator and walking figures (Fig. 6), ``evolution`` the
-run figures (Figs. 7, 8, sweeps), ``balance`` the 3-D ones (Figs. 10, 11).
+run figures (Figs. 7, 8, sweeps), ``balance`` the 3-D ones (Figs. 10, 11),
+``connections`` the connection analysis (Fig. 7 by importance, a heat map).
 """
 
 from pathlib import Path

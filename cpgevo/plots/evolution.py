@@ -37,24 +37,27 @@ def _positions() -> np.ndarray:
     return pos
 
 
-def plot_structure(W: np.ndarray, path, title: str = "") -> Path:
+def plot_structure(W: np.ndarray, path, title: str = "", importance=None) -> Path:
     """Fig. 7: the 12 neurons and their connections, edge width by weight.
 
     Args:
         W: float[12, 12] decoded weights, ``W[i, j]`` from source j to
             destination i (``genome.decode``); zeros are drawn as no edge.
         path: output image path.
+        importance: optional float[12, 12] in W's layout: edge width by it
+            instead (``cpgevo.connections``); edges of importance <= 0 dotted.
     """
     plt = _plt()
     W = np.asarray(W, float)
     pos = _positions()
-    wmax = max(float(W.max()), 1e-9)
+    width = W if importance is None else np.clip(np.asarray(importance, float), 0, None)
+    wmax = max(float(width.max()), 1e-9)
     fig, ax = plt.subplots(figsize=(6, 7))
     for i in range(12):
         for j in range(12):
-            w = W[i, j]
-            if w <= 0 or i == j:
+            if W[i, j] <= 0 or i == j:
                 continue
+            w = width[i, j]
             (x0, y0), (x1, y1) = pos[j], pos[i]
             ax.annotate(
                 "",
@@ -66,6 +69,7 @@ def plot_structure(W: np.ndarray, path, title: str = "") -> Path:
                     alpha=0.35 + 0.5 * w / wmax,
                     color="tab:blue" if (j in _LEFT) else "tab:red",
                     connectionstyle="arc3,rad=0.15",
+                    linestyle=":" if w <= 0 else "-",
                     shrinkA=9,
                     shrinkB=9,
                 ),

@@ -81,6 +81,9 @@ def plot_fig6(trace, path, title="walking pattern", every=8, dt=0.01) -> Path:
         for side, line in enumerate(_stick_lines(joints[k], sole[k], trunk[k], [1, 2])):
             ax_front.plot(line[:, 0], line[:, 1], color=colors[side], lw=0.4, alpha=0.3)
     ax_sag.plot(trunk[:, 0], trunk[:, 2], "k-", lw=1, label="trunk")
+    if getattr(trace, "zmp", None) is not None:
+        zmp_x = np.asarray(trace.zmp)[:, 0]
+        ax_sag.plot(zmp_x, np.zeros_like(zmp_x), "m.", ms=1.5, label="ZMP")
     ax_sag.plot(
         np.asarray(obs.com)[:, 0], np.asarray(obs.com)[:, 2], "g--", lw=1, label="CoM"
     )
@@ -113,8 +116,11 @@ def plot_fig6(trace, path, title="walking pattern", every=8, dt=0.01) -> Path:
     com, anchor = np.asarray(obs.com), np.asarray(obs.anchor)
     ax_com.plot(t, com[:, 0] - anchor[:, 0], label="forward")
     ax_com.plot(t, com[:, 1] - anchor[:, 1], label="lateral")
+    zmp_out = getattr(trace, "zmp_outside", None)
+    if zmp_out is not None:
+        ax_com.plot(t, np.asarray(zmp_out), "k-", lw=0.9, label="ZMP outside support")
     ax_com.set_xlabel("time (s)")
-    ax_com.set_ylabel("CoM - support foot (m)")
+    ax_com.set_ylabel("CoM - support foot, ZMP (m)")
     ax_com.legend(fontsize=7)
     fig.suptitle(title)
     fig.tight_layout()
