@@ -19,9 +19,9 @@ VPY="$TMP/venv/bin/python"
 "$VPY" -m pip install -q --upgrade pip
 # Built from a copy of what the wheel is made of, so that setuptools' build/
 # folder (whose stale files it would pack) stays out of the checkout.
-mkdir "$TMP/src"
-cp -R "$ROOT/pyproject.toml" "$ROOT/README.md" "$ROOT/cpgevo" "$TMP/src/"
-"$VPY" -m pip wheel -q --no-deps -w "$TMP/dist" "$TMP/src"
+mkdir "$TMP/source"
+cp -R "$ROOT/pyproject.toml" "$ROOT/README.md" "$ROOT/cpgevo" "$TMP/source/"
+"$VPY" -m pip wheel -q --no-deps -w "$TMP/dist" "$TMP/source"
 "$VPY" -m pip install -q "$TMP"/dist/cpgevo-*.whl
 echo "wheel check: built and installed $(basename "$TMP"/dist/cpgevo-*.whl)" \
   "in $((SECONDS - start)) s"

@@ -1,14 +1,27 @@
 """A plain numpy twin of the whole evaluation chain, for checks and baselines.
 
 genes -> Table I / Eq. (7) decode -> Matsuoka oscillator (Eqs. 1-3, RK4 with
-substeps) -> joint targets (Eqs. 4-6) -> planar kinematic walker -> fitness
-terms (Eqs. 8-12) and Eq. (13), written again from the equations and the
-documented behaviour of ``cpgevo.oscillator``, ``cpgevo.gait``,
-``cpgevo.walker2d`` and ``cpgevo.fitness`` (their module docstrings), without
-calling any of their functions: it is an independent check of them. Only data
-is shared: ``genome.TABLE_I`` and the robot's numbers (``walker2d.geometry()``
-arrays), and the settings objects (``FitnessConfig``, ``FitnessParams``,
-``OscillatorParams``) are read for their numbers.
+substeps) -> joint targets (Eqs. 4-6, under a joint reading, with the hips
+opened so the feet never cross) -> planar kinematic walker -> the cart-table
+ZMP of a low-passed CoM -> fitness terms (Eqs. 8-12 and the ZMP term) and
+Eq. (13), written again from the equations and the documented behaviour of
+``cpgevo.oscillator``, ``cpgevo.gait``, ``cpgevo.walker2d`` and
+``cpgevo.fitness`` (their module docstrings), without calling any of their
+functions: it is an independent check of them. Only data is shared:
+``genome.TABLE_I`` and the robot's numbers (``walker2d.geometry()`` arrays),
+and the settings objects (``FitnessConfig``, ``FitnessParams``,
+``OscillatorParams``) are read for their numbers and the reading's name.
+
+Where the twin takes another road than the JAX code, on purpose:
+
+- joint readings are its own table (:data:`READINGS`, from the gait module's
+  docstring), not ``gait.READINGS``;
+- the crossing rule's lateral sole position comes from the twin's own chain
+  (the unrolled leg's vector from the hip roll joint to the ankle roll joint,
+  turned by the roll axis), and the opening is shared between the legs in
+  closed form from each leg's capacity, not by two passes of clipped moves;
+- the distance to the double-support polygon (the hull of both soles) is the
+  exact minimum over the few points where it can be, not a ternary search.
 
 Two entry points:
 
@@ -35,7 +48,21 @@ N_NEURONS = 12
 # Initial inner states (cpgevo.oscillator): neurons 1, 3, 9 (left flexors) and
 # 6, 8, 12 (right extensors) start at 0.1, every other state at 0.
 X0_EXCITED = (0, 2, 8, 5, 7, 11)
-SIGNS = np.array([1.0, 1.0, -1.0, 1.0, 1.0])  # Eq. (13): -w3 h
+SIGNS = np.array([1.0, 1.0, -1.0, 1.0, 1.0, 1.0])  # Eq. (13): -w3 h; + w6 ZMP
+N_TERMS = len(SIGNS)
+GRAVITY = 9.81
+HIP_ROLL_MAX = np.pi / 4
+# Joint readings (cpgevo.gait's docstring), 0-based neurons: for hip pitch and
+# for hip roll, the first neuron of the (flexor, extensor) pair of the left and
+# of the right leg; then which gain gene (0 = G51, 1 = G52) scales pitch, roll.
+READINGS = {
+    "section3a": ((2, 6), (0, 4), 1, 0),  # Section III.A: G51 is hip-x (roll)
+    "section3a-g51": ((2, 6), (0, 4), 0, 1),
+    "abstract": ((0, 4), (2, 6), 0, 1),  # the abstract's order, the old reading
+}
+# A leg whose sole hardly moves sideways when it rolls (|dy/d sin(roll)| below
+# this, m) is left as it is: the other leg opens instead.
+STUCK_LEG = 1e-4
 
 
 def decode(genes: np.ndarray, dtype=np.float64):
@@ -75,21 +102,31 @@ def _oscillator_step(W, x, v, osc):
     return x, v
 
 
-def joint_angles(y, mu):
+def joint_angles(y, mu, reading: str = "section3a"):
     """Eqs. (4)-(6): outputs ``y[N, 12]``, gains ``mu[N, 3]`` -> ``q[N, 2, 6]``.
 
     Per leg the joints are (hip yaw, hip roll, hip pitch, knee, ankle pitch,
-    ankle roll); leg 0 is left. Neuron pairs (1-2, 3-4) drive the left hip
-    pitch and roll, (5-6, 7-8) the right ones, 9-10 and 11-12 the knees.
+    ankle roll); leg 0 is left. ``reading`` names the neuron pairs and gains
+    of hip pitch and hip roll (:data:`READINGS`); neurons 9-10 and 11-12
+    drive the knees with gene 53 whatever the reading. Feet may cross here:
+    :meth:`Legs.keep_apart` opens the hips.
     """
+    if reading not in READINGS:
+        raise ValueError(f"unknown joint reading {reading!r}")
+    (pitch_l, pitch_r), (roll_l, roll_r), pitch_gain, roll_gain = READINGS[reading]
     theta = lambda a, g: mu[:, g] * (y[:, a] - y[:, a + 1])  # noqa: E731
-    hip_pitch = np.stack([theta(0, 0), theta(4, 0)], axis=1)
+    hip_pitch = np.stack([theta(pitch_l, pitch_gain), theta(pitch_r, pitch_gain)], 1)
     # The right roll joint turns the other way for the same (mirrored) motion.
-    hip_roll = np.stack([theta(2, 1), -theta(6, 1)], axis=1)
+    hip_roll = np.stack([theta(roll_l, roll_gain), -theta(roll_r, roll_gain)], 1)
     knee_flexion = np.stack([theta(8, 2), theta(10, 2)], axis=1)
     hip_pitch = np.clip(hip_pitch, -np.pi / 2, np.pi / 2)
-    hip_roll = np.clip(hip_roll, -np.pi / 4, np.pi / 4)
+    hip_roll = np.clip(hip_roll, -HIP_ROLL_MAX, HIP_ROLL_MAX)
     knee = np.clip(-knee_flexion, -np.pi / 2, 0.0)  # our knee bends negative
+    return _level(hip_pitch, hip_roll, knee)
+
+
+def _level(hip_pitch, hip_roll, knee):
+    """Per-leg joints ``[N, 2, 6]`` with the soles kept level (Eqs. 5-6)."""
     return np.stack(
         [
             np.zeros_like(knee),
@@ -120,6 +157,27 @@ class Legs:
         K[..., 1, 0], K[..., 1, 2] = axes[..., 2], -axes[..., 0]
         K[..., 2, 0], K[..., 2, 1] = -axes[..., 1], axes[..., 0]
         self.K, self.KK = cast(K), cast(K @ K)  # [2, 6, 3, 3]
+        # Frontal plane, for the crossing rule. With level soles the sole is
+        # the ankle roll joint plus the sole offset, unrotated; below the hip
+        # roll joint the leg is a chain in its own x-z plane (pitch axes along
+        # y, no lateral offsets), turned as a whole by the roll angle r about
+        # the roll axis a = (+-1, 0, 0): a vector v of that plane goes to
+        # lateral sin(r) (a x v)_y = -a_x v_z sin(r). So a sole's lateral
+        # position is base_y + sin(r) * reach(pitch, knee), exactly.
+        off = np.asarray(geom.offsets, np.float64)
+        if not (
+            np.allclose(np.abs(axes[:, 1]), [1, 0, 0])
+            and np.allclose(np.abs(axes[:, 2:5]), [0, 1, 0])
+            and np.allclose(off[:, 2:, 1], 0.0)
+        ):
+            raise ValueError("the crossing rule needs the documented leg layout")
+        self.roll_axis_x = cast(axes[:, 1, 0])  # [2]: +-1
+        # yaw joint + roll joint (yaw = 0) + the sole's lateral offset.
+        self.base_y = cast(off[:, 0, 1] + off[:, 1, 1] + geom.sole[:, 1])
+        self.half_width = float(geom.foot_half_size[1])
+        self.standing_gap = float(
+            self.base_y[0] - self.base_y[1] - 2.0 * self.half_width
+        )
 
     def __call__(self, q):
         """``q[N, 2, 6]`` -> (sole[N, 2, 3], ankle[N, 2, 3], com[N, 3])."""
@@ -141,6 +199,99 @@ class Legs:
         com = (self.trunk_moment + moment.sum(axis=1)) / self.total_mass
         return sole, ankle, com
 
+    def _rotation(self, k, angle):
+        """Rodrigues rotations ``[N, 2, 3, 3]`` of joint ``k`` by ``angle[N, 2]``."""
+        s = np.sin(angle)[..., None, None]
+        c1 = 1.0 - np.cos(angle)[..., None, None]
+        return np.eye(3, dtype=self.dtype) + s * self.K[:, k] + c1 * self.KK[:, k]
+
+    def reach(self, q):
+        """``d y_sole / d sin(hip roll)`` per leg ``[N, 2]`` (m), soles level."""
+        # The unrolled chain from the hip roll joint to the ankle roll joint.
+        rot = self._rotation(2, q[..., 2])
+        v = self.offsets[:, 2] + np.matmul(rot, self.offsets[:, 3, :, None])[..., 0]
+        rot = np.matmul(rot, self._rotation(3, q[..., 3]))
+        v = v + np.matmul(rot, self.offsets[:, 4, :, None])[..., 0]
+        rot = np.matmul(rot, self._rotation(4, q[..., 4]))
+        v = v + np.matmul(rot, self.offsets[:, 5, :, None])[..., 0]
+        return -self.roll_axis_x * v[..., 2]
+
+    def sole_gap(self, q):
+        """Lateral gap ``[N]`` (m) between the two sole rectangles."""
+        y = self.base_y + self.reach(q) * np.sin(q[..., 1])
+        return (y[:, 0] - self.half_width) - (y[:, 1] + self.half_width)
+
+    def keep_apart(self, q, min_gap):
+        """The crossing rule: ``q[N, 2, 6]`` with the hip rolls opened so that
+        the soles keep ``min_gap`` (m) apart; returns ``(q, opened[N])``.
+
+        The missing gap is shared half and half; a leg that cannot take its
+        half (roll limit, or a leg that hardly moves sideways) leaves the rest
+        to the other. Legs already ``min_gap`` apart are not touched.
+        """
+        reach = self.reach(q)  # [N, 2]
+        sin_roll = np.sin(q[..., 1])
+        y = self.base_y + reach * sin_roll
+        deficit = min_gap - ((y[:, 0] - self.half_width) - (y[:, 1] + self.half_width))
+        opened = deficit > 0
+        if not np.any(opened):
+            return q, opened
+        lim = float(np.sin(HIP_ROLL_MAX))
+        movable = np.abs(reach) > STUCK_LEG
+        # How far each sole can still move outward (+y left, -y right), m.
+        outward = np.array([1.0, -1.0], self.dtype)
+        capacity = np.abs(reach) * lim - outward * reach * sin_roll
+        capacity = np.where(movable, np.maximum(capacity, 0.0), 0.0)
+        half = 0.5 * deficit
+        share = np.stack(
+            [
+                np.minimum(capacity[:, 0], deficit - np.minimum(half, capacity[:, 1])),
+                np.minimum(capacity[:, 1], deficit - np.minimum(half, capacity[:, 0])),
+            ],
+            axis=1,
+        )
+        new_sin = sin_roll + outward * share / np.where(movable, reach, 1.0)
+        new_roll = np.arcsin(np.clip(new_sin, -lim, lim))
+        roll = np.where(opened[:, None] & movable, new_roll, q[..., 1])
+        return _level(q[..., 2], roll, q[..., 3]), opened
+
+
+def _box_distance(d, half):
+    """Distance ``[N]`` from ``d[N, 2]`` (relative to a rectangle's centre) to
+    the rectangle of half size ``half[2]``."""
+    e = np.maximum(np.abs(d) - half, 0.0)
+    return np.sqrt(np.sum(e * e, axis=-1))
+
+
+def hull_distance(p, a, b, half):
+    """Distance ``[N]`` from ``p[N, 2]`` to the convex hull of two equal
+    axis-aligned rectangles centred at ``a[N, 2]`` and ``b[N, 2]``.
+
+    The hull is the rectangle swept along the segment, so the distance is
+    ``min_t box(p - a - t (b - a))`` for t in [0, 1]; the squared box
+    distance is a convex quadratic in t between the (at most four) values of
+    t where a coordinate crosses the rectangle's edge, so the minimum is at
+    t = 0, 1, one of those, or the stationary point of one of the four
+    quadratics (one per sign of the two coordinates): all are tried.
+    """
+    r, d = p - a, b - a
+    dd = np.sum(d * d, axis=-1)
+    safe = lambda x: np.where(x == 0, 1.0, x)  # noqa: E731
+    ts = [np.zeros_like(dd), np.ones_like(dd)]
+    for i in (0, 1):
+        for s in (-1.0, 1.0):
+            ts.append((r[:, i] - s * half[i]) / safe(d[:, i]))
+    for sx in (-1.0, 1.0):
+        for sy in (-1.0, 1.0):
+            ex, ey = r[:, 0] - sx * half[0], r[:, 1] - sy * half[1]
+            ts.append((d[:, 0] * ex + d[:, 1] * ey) / safe(dd))
+    best = None
+    for t in ts:
+        t = np.clip(t, 0.0, 1.0)
+        dist = _box_distance(r - t[:, None] * d, half)
+        best = dist if best is None else np.minimum(best, dist)
+    return best
+
 
 def _pick(pair, side):
     """``pair[n, side[n]]`` for ``pair[N, 2, ...]``."""
@@ -156,26 +307,42 @@ def evaluate(genes, config=None, params=None, osc=None, robot=None,
       genes: ``[N, 53]``.
       config, params, osc: ``cpgevo.fitness.FitnessConfig``,
         ``FitnessParams``, ``cpgevo.oscillator.OscillatorParams`` (defaults
-        as in ``fitness.evaluate_population``); only their numbers are read.
+        as in ``fitness.evaluate_population``); only their numbers (and the
+        reading's name) are read.
       robot: a ``cpgevo.robot.Robot`` (default ``cpgevo/assets/humanoid.xml``).
       dtype: float dtype of the computation.
-      diagnostics: a dict, or None; if a dict, ``"switch_margin"`` is set to
-        ``[N]``, the smallest ``|z|`` of a descending swing foot when the
-        support-switch test was made: a margin near float32's resolution
-        (about 1e-7 m) means the walk can switch support one step earlier or
-        later under another rounding.
+      diagnostics: a dict, or None; if a dict, it gets ``[N]`` arrays:
+        ``"switch_margin"``, the smallest ``|z|`` of a descending swing foot
+        when the support-switch test was made (a margin near float32's
+        resolution, about 1e-7 m, means the walk can switch support one step
+        earlier or later under another rounding); ``"crossing_steps"``, the
+        control steps (warm-up included) at which the crossing rule opened
+        the hips; ``"double_support_steps"``, the scored steps in double
+        support.
 
     Returns:
-      ``(fitness[N], terms[N, 5])`` as numpy arrays; invalid genomes or walks
+      ``(fitness[N], terms[N, 6])`` as numpy arrays; invalid genomes or walks
       get ``WORST_FITNESS`` and zero terms.
     """
     config = jfitness.default_config() if config is None else config
     params = jfitness.default_params() if params is None else params
     osc = oscillator.default_params() if osc is None else osc
     weights = np.asarray(params.weights, np.float64)
+    if weights.shape != (N_TERMS,):
+        raise ValueError(f"weights must have {N_TERMS} entries, got {weights.shape}")
     d_v, d_l = float(params.desired_speed), float(params.desired_step_length)
     h_cap = float(params.step_height_cap)
-    legs = Legs(walker2d.geometry(robot), dtype)
+    geom = walker2d.geometry(robot)
+    legs = Legs(geom, dtype)
+    reading = config.reading
+    min_gap = float(config.foot_clearance)
+    if not 0.0 <= min_gap < legs.standing_gap:
+        raise ValueError(
+            f"foot_clearance must be in [0, {legs.standing_gap}) m, got {min_gap}"
+        )
+    omega = 2.0 * np.pi * float(config.zmp_filter_hz)
+    down = float(config.double_support_height)
+    sole_half = np.asarray(geom.foot_half_size[:2], dtype)
 
     genes = np.asarray(genes, dtype)
     n = genes.shape[0]
@@ -185,17 +352,27 @@ def evaluate(genes, config=None, params=None, osc=None, robot=None,
     x[:, X0_EXCITED] = 0.1
     v = np.zeros((n, N_NEURONS), dtype)
 
+    def targets(x):
+        q = joint_angles(np.maximum(x, 0.0), mu, reading)
+        return legs.keep_apart(q, min_gap)
+
     # Walker start: trunk above the origin, the lower sole is the support.
-    sole, _, _ = legs(joint_angles(np.maximum(x, 0.0), mu))
+    q, opened = targets(x)
+    crossing_steps = opened.astype(np.int64)
+    sole, _, com = legs(q)
     support = np.where(sole[:, 1, 2] < sole[:, 0, 2], 1, 0)
     trunk = np.zeros((n, 3), dtype)
     trunk[:, 2] = -_pick(sole, support)[:, 2]
     anchor = trunk + _pick(sole, support)
     swing_z = trunk[:, 2] + _pick(sole, 1 - support)[:, 2]
+    # The ZMP's CoM filter starts at rest on the start pose's CoM.
+    com_f, com_fv = trunk + com, np.zeros((n, 3), dtype)
 
     zeros = lambda: np.zeros(n, dtype)  # noqa: E731
     speed, speed_err, step_err, n_taken = zeros(), zeros(), zeros(), zeros()
     swing_max, height, com_lat, com_fwd = zeros(), zeros(), zeros(), zeros()
+    zmp_out = zeros()
+    n_double = np.zeros(n, np.int64)
     finite = np.ones(n, bool)
     margin = np.full(n, np.inf)
     gain = min(CONTROL_PERIOD_S / config.speed_filter_s, 1.0)
@@ -203,7 +380,9 @@ def evaluate(genes, config=None, params=None, osc=None, robot=None,
 
     for t in range(config.warmup_steps + config.n_steps):
         x, v = _oscillator_step(W, x, v, osc)
-        sole, ankle, com = legs(joint_angles(np.maximum(x, 0.0), mu))
+        q, opened = targets(x)
+        crossing_steps += opened
+        sole, ankle, com = legs(q)
         # Trunk hangs from the support foot; the swing foot follows.
         other = 1 - support
         trunk_new = anchor - _pick(sole, support)
@@ -225,6 +404,17 @@ def evaluate(genes, config=None, params=None, osc=None, robot=None,
         trunk, swing_z = trunk_new, swing[:, 2]
         com = trunk + com
 
+        # ZMP: c_f'' = omega^2 (c - c_f) - 2 omega c_f' (critically damped),
+        # semi-implicit Euler; p = c_f - (c_f,z / g) c_f'' on the floor.
+        com_fa = omega * omega * (com - com_f) - 2.0 * omega * com_fv
+        com_fv = com_fv + CONTROL_PERIOD_S * com_fa
+        com_f = com_f + CONTROL_PERIOD_S * com_fv
+        zmp = com_f[:, :2] - (com_f[:, 2:3] / GRAVITY) * com_fa[:, :2]
+        double = swing[:, 2] <= down  # the swing sole counts as down
+        on_support = _box_distance(zmp - anchor[:, :2], sole_half)
+        on_both = hull_distance(zmp, anchor[:, :2], swing[:, :2], sole_half)
+        outside = np.where(double, on_both, on_support)
+
         # Fitness sums (Eqs. 8-12). The speed filter, the swing's running
         # maximum and the finiteness check run during the warm-up too.
         speed = speed + gain * (raw_speed - speed)
@@ -243,9 +433,13 @@ def evaluate(genes, config=None, params=None, osc=None, robot=None,
         height += np.where(switched, ended, 0.0)
         com_lat += np.abs(com[:, 1] - anchor[:, 1])
         com_fwd += np.abs(com[:, 0] - anchor[:, 0])
+        zmp_out += outside
+        n_double += double
 
     if diagnostics is not None:
         diagnostics["switch_margin"] = margin
+        diagnostics["crossing_steps"] = crossing_steps
+        diagnostics["double_support_steps"] = n_double
     T = config.n_steps
     with np.errstate(invalid="ignore", divide="ignore"):
         terms = np.stack(
@@ -255,6 +449,7 @@ def evaluate(genes, config=None, params=None, osc=None, robot=None,
                 height / np.maximum(n_taken, 1),
                 com_lat / T,
                 com_fwd / T,
+                zmp_out / T,
             ],
             axis=1,
         )
@@ -266,7 +461,7 @@ def evaluate(genes, config=None, params=None, osc=None, robot=None,
 
 def evaluate_one(genes, config=None, params=None, osc=None, robot=None,
                  dtype=np.float64):  # fmt: skip
-    """One genome ``genes[53]`` -> ``(fitness, terms[5])``: a DEAP-style call.
+    """One genome ``genes[53]`` -> ``(fitness, terms[6])``: a DEAP-style call.
 
     The same numpy code with a population of one: a user who evaluates genome
     by genome pays numpy's per-call overhead on tiny arrays every step.

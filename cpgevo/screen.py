@@ -315,17 +315,26 @@ def c_first_fall(
     ``[N]``. The fall test is the env's (tilt, height).
     """
     env = humanoid.HumanoidEnv(env_config)
-    n = _n_steps(seconds)
     genes = np.atleast_2d(np.asarray(genes, np.float32))
-    targets = servo_targets(env, genes, n).astype(np.float64)
+    targets = servo_targets(env, genes, _n_steps(seconds))
+    return c_walk(env, targets, noise, seed)
+
+
+def c_walk(env: humanoid.HumanoidEnv, targets, noise: float = 0.0, seed: int = 0):
+    """MuJoCo C walks of given leg servo targets ``[N, T, 12]`` (arms at 0),
+    stopped at the first fall; what :func:`c_first_fall` returns."""
+    targets = np.asarray(targets, np.float64)
+    n = targets.shape[1]
     r, cfg = env.robot, env.config
     m = env.make_mj_model(cfg, r)
     d = mujoco.MjData(m)
     cos_tilt = np.cos(cfg.fall_tilt)
     joints = np.concatenate([r.leg_qpos_adr, r.arm_qpos_adr])
-    out = {k: np.zeros(len(genes)) for k in ("first_fall_s", "forward_m", "lateral_m")}
-    out["fell"] = np.zeros(len(genes), bool)
-    for i in range(len(genes)):
+    out = {
+        k: np.zeros(len(targets)) for k in ("first_fall_s", "forward_m", "lateral_m")
+    }
+    out["fell"] = np.zeros(len(targets), bool)
+    for i in range(len(targets)):
         mujoco.mj_resetData(m, d)
         d.qpos[:] = r.stand_qpos
         if noise > 0:

@@ -73,7 +73,10 @@ class WalkSettings:
 
 def check_settings(reading, foot_clearance, zmp_filter_hz, double_support_height):
     """ConfigError for a bad reading name or out-of-range walk settings."""
-    gait.reading(reading)
+    try:
+        gait.reading(reading)
+    except ConfigError as err:
+        raise ConfigError(f"reading: {err}") from None
     if not (isinstance(foot_clearance, int | float) and foot_clearance >= 0):
         raise ConfigError(f"foot_clearance must be >= 0 m, got {foot_clearance!r}")
     # Semi-implicit Euler needs omega * DT < 2 (com_filter_step).

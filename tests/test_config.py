@@ -4,7 +4,7 @@ import tomllib
 
 import pytest
 
-from cpgevo import cli, config
+from cpgevo import cli, config, fitness, robot
 from cpgevo.errors import ConfigError, InputFileError, MissingPathError
 
 
@@ -15,9 +15,18 @@ def test_presets():
     assert paper.evolution.children == 1
     assert paper.evolution.alpha == paper.evolution.beta == 0.01
     assert paper.bounds.weight_min == -3.5 and paper.bounds.gain_max == 3.0
-    assert paper.fitness_params.weights == (0.2, 0.3, 0.2, 0.2, 0.1)
+    # Table III's five weights and 0 for the ZMP term.
+    assert paper.fitness_params.weights == (0.2, 0.3, 0.2, 0.2, 0.1, 0.0)
+    assert paper.fitness_params.weights == fitness.PAPER_WEIGHTS
     assert config.preset("fast").evolution.children > 1
     quick = config.preset("quick")
+    for name in ("quick", "fast"):
+        weights = config.preset(name).fitness_params.weights
+        assert weights == fitness.STABLE_WEIGHTS and weights[5] > 0, name
+    # Every preset walks with the default reading and the crossing rule.
+    for name in config.PRESETS:
+        fc = config.preset(name).fitness
+        assert fc.reading == "section3a" and fc.foot_clearance == robot.MIN_SOLE_GAP
     assert quick.evolution.generations // quick.run.checkpoint_every >= 3
     hash(paper)  # static-argument ready
 
@@ -48,14 +57,29 @@ def test_toml_round_trip(tmp_path):
         ({"evolution": {"alpha": -1.0}}, "evolution.alpha must be >= 0"),
         ({"evolution": {"alpha": float("nan")}}, "evolution.alpha: expected a finite"),
         ({"bounds": {"weight_min": 4.0}}, "bounds.weight_min .* below"),
-        ({"fitness_params": {"weights": [1.0, 2.0]}}, "weights must have 5"),
-        ({"fitness_params": {"weights": [1, 1, 1, 1, float("inf")]}}, "finite"),
+        ({"fitness_params": {"weights": [1.0, 2.0]}}, "weights must have 6"),
+        (
+            {"fitness_params": {"weights": [1, 1, 1, 1, 1]}},
+            "^fitness_params.weights must have 6 numbers, got 5$",
+        ),
+        (
+            {"fitness_params": {"weights": [1, 1, 1, 1, 1, 1, 1]}},
+            "^fitness_params.weights must have 6 numbers, got 7$",
+        ),
+        ({"fitness_params": {"weights": [1, 1, 1, 1, 1, float("inf")]}}, "finite"),
         (
             {"fitness_params": {"weights": 1.0}},
             "fitness_params.weights: expected a list",
         ),
         ({"fitness": {"n_steps": 0}}, "fitness.n_steps"),
         ({"fitness": {"n_step": 10}}, "did you mean 'n_steps'"),
+        ({"fitness": {"reading": "nope"}}, "^fitness\\.reading: unknown joint reading"),
+        ({"fitness": {"reading": "section3"}}, "did you mean 'section3a'"),
+        ({"fitness": {"reading": 3}}, "fitness.reading: expected a string"),
+        ({"fitness": {"foot_clearance": -0.001}}, "fitness.foot_clearance"),
+        ({"fitness": {"zmp_filter_hz": 0.0}}, "fitness.zmp_filter_hz"),
+        ({"fitness": {"zmp_filter_hz": 40.0}}, "fitness.zmp_filter_hz"),
+        ({"fitness": {"double_support_height": -1.0}}, "double_support_height"),
         ({"oscillator": {"method": "rk5"}}, "oscillator.method must be one of"),
         ({"oscillator": {"dt": 0.0}}, "oscillator.dt must be > 0"),
         ({"run": {"chunk": 7}}, "must be a positive multiple of run.chunk"),
@@ -68,6 +92,30 @@ def test_validation_errors(data, match):
     with pytest.raises(ConfigError, match=match) as err:
         config.from_dict(data)
     assert isinstance(err.value, ValueError)
+
+
+@pytest.mark.parametrize("n", [5, 7])
+def test_wrong_number_of_weights_in_a_toml_is_one_line(tmp_path, n):
+    path = tmp_path / "w.toml"
+    path.write_text(f"[fitness_params]\nweights = {[0.1] * n}\n")
+    with pytest.raises(ConfigError) as err:
+        config.load(path)
+    message = str(err.value)
+    assert "\n" not in message
+    assert message == f"{path}: fitness_params.weights must have 6 numbers, got {n}"
+
+
+def test_unknown_reading_in_a_toml(tmp_path):
+    path = tmp_path / "r.toml"
+    path.write_text('[fitness]\nreading = "nope"\n')
+    with pytest.raises(ConfigError, match="unknown joint reading 'nope'") as err:
+        config.load(path)
+    message = str(err.value)
+    assert "\n" not in message
+    assert message.startswith(f"{path}: fitness.reading: ")  # names the field
+    assert "section3a" in message  # the choices are listed
+    path.write_text('[fitness]\nreading = "abstract"\n')
+    assert config.load(path).fitness.reading == "abstract"
 
 
 def test_invalid_toml_names_file_and_line(tmp_path):
@@ -104,12 +152,14 @@ def test_sweep_config(tmp_path):
     path.write_text(
         'preset = "quick"\n[evolution]\ngenerations = 10\n'
         '[[sweep.runs]]\nname = "a"\n'
-        '[[sweep.runs]]\nname = "b"\nweights = [1.0, 0.0, 0.0, 0.0, 0.0]\nseed = 4\n'
+        '[[sweep.runs]]\nname = "b"\nweights = [1.0, 0.0, 0.0, 0.0, 0.0, 0.5]\n'
+        "seed = 4\n"
         "[[sweep.runs]]\ndesired_speed = 0.3\n"
     )
     sw = config.load_sweep(path)
     assert [r.name for r in sw.runs] == ["a", "b", "run02"]
-    assert sw.runs[1].fitness_params.weights == (1.0, 0.0, 0.0, 0.0, 0.0)
+    assert sw.runs[1].fitness_params.weights == (1.0, 0.0, 0.0, 0.0, 0.0, 0.5)
+    assert sw.runs[0].fitness_params.weights == fitness.STABLE_WEIGHTS  # quick
     assert sw.runs[1].seed == 4 and sw.runs[0].seed == sw.base.evolution.seed
     assert sw.runs[2].fitness_params.desired_speed == 0.3
     assert sw.base.evolution.generations == 10
@@ -121,10 +171,14 @@ def test_sweep_config(tmp_path):
         (None, "at least one"),
         ({"runs": []}, "non-empty"),
         ({"runs": [{"name": "a"}, {"name": "a"}]}, "used twice"),
-        ({"runs": [{"wieghts": [1, 1, 1, 1, 1]}]}, "did you mean 'weights'"),
+        ({"runs": [{"wieghts": [1, 1, 1, 1, 1, 1]}]}, "did you mean 'weights'"),
         ({"runs": [{"name": "a/b"}]}, "name must be"),
         ({"runs": [{"seed": -1}]}, "seed must be"),
-        ({"runs": [{"weights": [1, 1, 1]}]}, "sweep.runs\\[0\\].weights must have 5"),
+        ({"runs": [{"weights": [1, 1, 1]}]}, "sweep.runs\\[0\\].weights must have 6"),
+        (
+            {"runs": [{"weights": [1, 1, 1, 1, 1]}]},
+            "sweep.runs\\[0\\].weights must have 6 numbers, got 5",
+        ),
         ({"runs": [{}], "extra": 1}, "sweep.extra: unknown key"),
     ],
 )

@@ -18,12 +18,12 @@ from cpgevo.errors import CheckpointError, ConfigError, MissingPathError, RunLoc
 
 
 def toy(genes, fparams, fitness_config, osc):
-    """Five terms from the first genes; Eq. (13)-style weighted sum."""
-    x = genes[:, :5]
+    """Six terms from the first genes; Eq. (13)-style weighted sum."""
+    x = genes[:, :6]
     target = jnp.stack(
-        [fparams.desired_speed, fparams.desired_step_length, 0.0, 0.0, 0.0]
+        [fparams.desired_speed, fparams.desired_step_length, 0.0, 0.0, 0.0, 0.0]
     )
-    terms = (x - target[None, :]) ** 2 + 0.01 * jnp.sum(genes[:, 5:50] ** 2, -1)[
+    terms = (x - target[None, :]) ** 2 + 0.01 * jnp.sum(genes[:, 6:50] ** 2, -1)[
         :, None
     ]
     return jnp.sum(terms * fparams.weights[None, :], -1), terms

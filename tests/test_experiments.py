@@ -32,7 +32,7 @@ def test_evolve_structure_tiny(tmp_path):
     out = evolve_structure.main(tmp_path / "run", overrides=TINY, progress=False)
     best = json.loads((out / "best.json").read_text())
     assert best["generation"] == 6 and len(best["genes"]) == 53
-    assert len(best["terms"]) == 5
+    assert len(best["terms"]) == 6
     rows = [
         json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()
     ]

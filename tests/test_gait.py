@@ -189,22 +189,23 @@ def _level_q(pitch, roll, knee):
 
 
 def _fk_gap(geom, half_width, q):
-    """The soles' lateral gap from the walker's forward kinematics."""
-    sole = walker2d.leg_kinematics(geom, q).sole
+    """The soles' lateral gap from the walker's forward kinematics, ``q[N, 12]``."""
+    sole = jax.vmap(lambda q: walker2d.leg_kinematics(geom, q).sole)(q)
     return (sole[..., 0, 1] - half_width) - (sole[..., 1, 1] + half_width)
 
 
 def test_standing_gap_of_our_robot(feet):
     rob = robot.load_robot()
     geom = walker2d.geometry(rob)
-    gap = float(_fk_gap(geom, rob.foot_half_size[1], np.zeros(12, np.float32)))
+    gap = float(_fk_gap(geom, rob.foot_half_size[1], np.zeros((1, 12), np.float32))[0])
     assert gap == pytest.approx(0.024, abs=1e-6)
     assert gait.standing_gap(feet) == pytest.approx(gap, abs=1e-7)
     assert feet.min_gap == pytest.approx(robot.MIN_SOLE_GAP)
 
 
-def test_sole_gap_against_the_walkers_kinematics(feet, rng):
+def test_sole_gap_against_the_walkers_kinematics(feet):
     """``sole_gap`` (closed form) against the forward kinematics of the chains."""
+    rng = np.random.default_rng(3)
     rob = robot.load_robot()
     geom = walker2d.geometry(rob)
     n = 400
@@ -212,7 +213,7 @@ def test_sole_gap_against_the_walkers_kinematics(feet, rng):
     roll = rng.uniform(*gait.HIP_ROLL_LIMIT, (n, 2))
     knee = rng.uniform(*gait.KNEE_LIMIT, (n, 2))
     q = _level_q(*(jnp.asarray(a, jnp.float32) for a in (pitch, roll, knee)))
-    kin = walker2d.leg_kinematics(geom, q)
+    kin = jax.vmap(lambda q: walker2d.leg_kinematics(geom, q))(q)
     # The premise of the closed form: Eqs. (5)-(6) keep the soles level.
     np.testing.assert_allclose(
         kin.sole_rot, np.broadcast_to(np.eye(3), kin.sole_rot.shape), atol=2e-6
@@ -223,6 +224,12 @@ def test_sole_gap_against_the_walkers_kinematics(feet, rng):
     assert fk.min() < 0 < fk.max()  # the sample has crossing and open feet
 
 
+def _straight_leg():
+    """Hip roll joint to ankle roll joint of a straight leg (m), from the MJCF."""
+    off = robot.load_robot().leg_offsets
+    return float(-off[0, 2:, 2].sum())
+
+
 def test_crossing_rule_by_hand(feet):
     """Both hips adducted by 0.2 rad, legs straight: the soles overlap; the rule
     opens both rolls alike until the gap is exactly min_gap."""
@@ -231,7 +238,7 @@ def test_crossing_rule_by_hand(feet):
     mu = np.ones(3, np.float32)
     q0 = np.asarray(gait.leg_targets(y, mu))
     np.testing.assert_allclose(q0[[1, 7]], [-0.2, 0.2], rtol=1e-6)
-    leg = -(feet.thigh[1] + feet.shank[1]) - feet.drop  # straight leg: L_z
+    leg = _straight_leg()
     standing = gait.standing_gap(feet)
     gap0 = standing + 2 * leg * np.sin(-0.2)
     assert float(gait.sole_gap(feet, q0)) == pytest.approx(gap0, abs=1e-6)
@@ -247,28 +254,24 @@ def test_crossing_rule_by_hand(feet):
 
 
 def test_crossing_rule_puts_a_stuck_legs_share_on_the_other(feet):
-    """A leg at its roll limit cannot open: the other leg takes all of it."""
+    """A leg held horizontal (hip pitch pi/2, knee straight) cannot move its sole
+    sideways by rolling: the other leg takes all of the opening."""
     y = np.zeros(12, np.float32)
-    y[1], y[5] = 0.2, 0.0  # left adducted by 0.2, right roll 0
+    y[2] = 5.0  # neuron 3: left hip pitch clipped to pi/2, knee straight
+    y[1] = 0.3  # left roll -0.3 (inward, but the horizontal leg does not move)
+    y[5] = 0.3  # right roll joint +0.3: inward
     mu = np.ones(3, np.float32)
-    custom = feet._replace(min_gap=np.float32(0.02))
-    # Right: already at the abduction limit -pi/4, so only the left can open.
-    y[4] = 5.0  # r theta +5 -> right roll joint clipped to -pi/4
     q0 = np.asarray(gait.leg_targets(y, mu))
-    assert q0[7] == pytest.approx(-np.pi / 4)
-    gap0 = float(gait.sole_gap(custom, q0))
-    q = np.asarray(gait.leg_targets(y, mu, feet=custom))
-    # The right sole is already far out, so nothing to do here: check the
-    # rule only fires when needed, then force a real deficit.
-    assert gap0 > custom.min_gap
-    np.testing.assert_array_equal(q, q0)
-    y[4], y[7] = 0.0, 5.0  # right roll joint clipped to +pi/4: inward, stuck
-    q0 = np.asarray(gait.leg_targets(y, mu))
-    assert q0[7] == pytest.approx(np.pi / 4)
-    q = np.asarray(gait.leg_targets(y, mu, feet=custom))
-    assert float(gait.sole_gap(custom, q)) >= custom.min_gap - 1e-6
-    assert q[1] > q0[1] and q[7] < q0[7]  # both open ...
-    assert np.all(np.abs(q[[1, 7]]) <= ROLL_MAX)
+    assert q0[2] == pytest.approx(np.pi / 2) and q0[3] == 0.0
+    leg = _straight_leg()
+    standing = gait.standing_gap(feet)
+    gap0 = float(gait.sole_gap(feet, q0))
+    assert gap0 == pytest.approx(standing - leg * np.sin(0.3), abs=1e-6) and gap0 < 0
+    q = np.asarray(gait.leg_targets(y, mu, feet=feet))
+    assert q[1] == q0[1]  # the stuck leg keeps its roll
+    right = np.arcsin((standing - robot.MIN_SOLE_GAP) / leg)
+    assert q[7] == pytest.approx(right, abs=1e-6)
+    assert float(gait.sole_gap(feet, q)) == pytest.approx(robot.MIN_SOLE_GAP, abs=1e-6)
 
 
 _RULES = {}
@@ -286,29 +289,31 @@ def _rule(name, feet):
 
 
 BOUNDS = genome.GenomeBounds()
-genome_in_bounds = arrays(
-    np.float32,
-    (53,),
-    elements=st.floats(BOUNDS.weight_min, BOUNDS.weight_max, width=32),
-).map(lambda g: np.asarray(genome.clip(g), np.float32))  # gains into [0.8, 3]
+# A genome inside the bounds: 50 weight genes and 3 gains, each in its range.
+genome_in_bounds = st.tuples(
+    arrays(
+        np.float32,
+        (genome.N_WEIGHT_GENES,),
+        elements=st.floats(BOUNDS.weight_min, BOUNDS.weight_max, width=32),
+    ),
+    arrays(
+        np.float32,
+        (genome.N_GAINS,),
+        elements=st.floats(BOUNDS.gain_min, BOUNDS.gain_max).map(np.float32),
+    ),
+).map(lambda wg: np.clip(np.concatenate(wg), BOUNDS.low(), BOUNDS.high()))
 outputs = arrays(np.float32, (16, 12), elements=st.floats(0.0, 2.0, width=32))
 
 
 @settings(max_examples=60, deadline=None)
-@given(
-    name=st.sampled_from(sorted(gait.READINGS)),
-    genes=genome_in_bounds,
-    y=outputs,
-    gains=arrays(np.float32, (3,), elements=st.floats(0.8, 3.0, width=32)),
-    use_genome_gains=st.booleans(),
-)
-def test_feet_never_cross(feet, name, genes, y, gains, use_genome_gains):
+@given(name=st.sampled_from(sorted(gait.READINGS)), genes=genome_in_bounds, y=outputs)
+def test_feet_never_cross(feet, name, genes, y):
     """For every reading, genome in the bounds and oscillator outputs: the
     soles keep min_gap apart, hip rolls stay in their limits, and targets that
     already keep the gap are left bit-identical."""
+    assert np.all((genes >= BOUNDS.low()) & (genes <= BOUNDS.high()))
     _, mu = genome.decode(genes)
-    mu = np.asarray(mu) if use_genome_gains else gains
-    mu = np.broadcast_to(mu, (len(y), 3))
+    mu = np.broadcast_to(np.asarray(mu), (len(y), 3))
     q, q_free = (np.asarray(a) for a in _rule(name, feet)(y, mu))
     gap = np.asarray(gait.sole_gap(feet, q))
     assert np.all(gap >= feet.min_gap - 1e-6), gap.min()

@@ -21,8 +21,11 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from cpgevo import config, fitness, genome, oscillator, ssga
+from cpgevo import config, fitness, gait, genome, oscillator, ssga
 from cpgevo.errors import ConfigError
+
+N_TERMS = fitness.N_TERMS
+assert N_TERMS == config.N_TERMS == 6
 
 BASE = config.to_dict(config.preset("quick"))
 SECTIONS = {k: v for k, v in BASE.items() if isinstance(v, dict)}
@@ -97,7 +100,7 @@ OUT_OF_RANGE = {
     ("bounds", "weight_min"): (st.floats(min_value=3.5), "bounds.weight_min"),
     ("bounds", "gain_max"): (st.floats(max_value=0.8), "bounds.gain_max"),
     ("fitness_params", "weights"): (
-        st.lists(st.floats(-1, 1), max_size=8).filter(lambda w: len(w) != 5),
+        st.lists(st.floats(-1, 1), max_size=8).filter(lambda w: len(w) != N_TERMS),
         "fitness_params.weights",
     ),
     ("fitness_params", "desired_speed"): (
@@ -113,6 +116,22 @@ OUT_OF_RANGE = {
     ("fitness", "speed_filter_s"): (
         st.floats(max_value=-1e-9),
         "fitness.speed_filter_s",
+    ),
+    ("fitness", "reading"): (
+        st.text(max_size=12).filter(lambda r: r not in gait.READINGS),
+        "fitness.reading",
+    ),
+    ("fitness", "foot_clearance"): (
+        st.floats(max_value=-1e-9),
+        "fitness.foot_clearance",
+    ),
+    ("fitness", "zmp_filter_hz"): (
+        st.one_of(st.floats(max_value=0), st.floats(min_value=1 / (np.pi * 0.01))),
+        "fitness.zmp_filter_hz",
+    ),
+    ("fitness", "double_support_height"): (
+        st.floats(max_value=-1e-9),
+        "fitness.double_support_height",
     ),
     ("oscillator", "tau_inner"): (st.floats(max_value=0), "oscillator.tau_inner"),
     ("oscillator", "dt"): (st.floats(max_value=0), "oscillator.dt"),
@@ -250,10 +269,16 @@ def valid_config(draw):
             "n_steps": draw(st.integers(1, 10**4)),
             "warmup_steps": draw(st.integers(0, 10**3)),
             "speed_filter_s": draw(non_negative),
+            "reading": draw(st.sampled_from(sorted(gait.READINGS))),
+            "foot_clearance": draw(st.floats(0, 0.02)),
+            "zmp_filter_hz": draw(st.floats(0.1, 30)),
+            "double_support_height": draw(st.floats(0, 0.05)),
         },
         "fitness_params": {
             "weights": draw(
-                st.lists(finite | st.integers(-5, 5), min_size=5, max_size=5)
+                st.lists(
+                    finite | st.integers(-5, 5), min_size=N_TERMS, max_size=N_TERMS
+                )
             ),
             "desired_speed": draw(non_negative),
             "desired_step_length": draw(non_negative),
@@ -397,6 +422,6 @@ def test_hostile_genomes_never_nan_never_best(walking_genes, data):
 def test_all_invalid_population_prefers_a_finite_elite():
     genes = jnp.zeros((4, genome.N_GENES)).at[0].set(jnp.nan)
     fit = jnp.full((4,), fitness.WORST_FITNESS, jnp.float32)
-    state = ssga.init(jax.random.key(0), genes, fit, jnp.zeros((4, 5)))
+    state = ssga.init(jax.random.key(0), genes, fit, jnp.zeros((4, N_TERMS)))
     best = int(ssga.argbest(state.fitness))
     assert np.isfinite(np.asarray(state.genes[best])).all()

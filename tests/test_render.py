@@ -203,7 +203,8 @@ def test_missing_osmesa_is_one_clear_error(tmp_path):
         "from cpgevo.errors import CpgevoError\n"
         "q = np.tile(robot.load_robot().mj_model.qpos0, (2, 1))\n"
         "try:\n"
-        "    render.render_rollout(robot.DEFAULT_PATH, q, 'v.mp4', width=32, height=24)\n"
+        "    render.render_rollout(robot.DEFAULT_PATH, q, 'v.mp4', width=32,\n"
+        "                          height=24)\n"
         "except CpgevoError as err:\n"
         "    print('ERROR', err)\n",
         tmp_path,
@@ -211,7 +212,8 @@ def test_missing_osmesa_is_one_clear_error(tmp_path):
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "Traceback" not in proc.stderr
     (line,) = proc.stdout.splitlines()
-    assert line.startswith("ERROR ") and "libosmesa6" in line and "MUJOCO_GL=egl" in line
+    assert line.startswith("ERROR ") and "NullFunctionError" in line
+    assert "libosmesa6" in line and "MUJOCO_GL=egl" in line
     assert not (tmp_path / "v.mp4").exists()
 
 

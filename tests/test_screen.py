@@ -111,3 +111,14 @@ def test_screen_bad_input_is_one_line(argv, message, tmp_path, capsys):
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and message in err
     assert not out.exists()
+
+
+def test_the_3d_fixture_walks_in_mujoco_c():
+    """The planar-evolved gait of docs/results.md walks in MuJoCo C (float64),
+    arms at 0, from perturbed starts: the reading, the crossing rule and the
+    humanoid's servo targets together (a change to any of them shows here)."""
+    g = genome.load_genes(Path(__file__).parent / "fixtures" / "walking_genome_3d.json")
+    r = screen.c_first_fall(np.stack([g] * 4), 5.0, noise=0.02, seed=0)
+    assert not np.any(r["fell"])
+    assert np.all(r["forward_m"] / 5.0 > 0.08)
+    assert np.all(r["lateral_m"] < 0.1)
