@@ -95,35 +95,46 @@ def _stage_fn(stage: str, config, params, osc):
     cannot drop the work.
     """
     geom = walker2d.geometry()
+    walk = config.walk
+    feet = walker2d.feet(geom, walk)
     total = config.warmup_steps + config.n_steps
+    half = geom.foot_half_size[:2]
 
     def one(genes):
         W, mu = genome.decode(genes)
-        s0 = oscillator.default_state()
-        w0 = walker2d.init(geom, gait.leg_targets(oscillator.output(s0.x), mu))
+        c0 = walker2d.walk_start(geom, walk, mu)
         a0 = fitness._acc_init()
 
         def body(carry, t):
-            s, w, a, sink = carry
+            s, w, f, a, sink = carry
             s, y = oscillator.step_control(W, osc, s)
             if stage == "oscillator":
-                return (s, w, a, sink + y.sum()), None
-            q = gait.leg_targets(y, mu)
+                return (s, w, f, a, sink + y.sum()), None
+            q = gait.leg_targets(y, mu, walk.reading, feet)
             if stage == "+ gait":
-                return (s, w, a, sink + q.sum()), None
+                return (s, w, f, a, sink + q.sum()), None
             if stage == "+ kinematics":
                 kin = walker2d.leg_kinematics(geom, q)
                 out = kin.sole.sum() + kin.com.sum() + kin.joints[:, 4].sum()
-                return (s, w, a, sink + out), None
+                return (s, w, f, a, sink + out), None
             w, obs = walker2d.step(geom, w, q)
             if stage == "+ walker":
                 out = obs.trunk.sum() + obs.com.sum() + obs.swing.sum()
-                return (s, w, a, sink + out + obs.swing_ankle.sum()), None
-            a = fitness.accumulate(a, obs, params, t >= config.warmup_steps, config)
-            return (s, w, a, sink), None
+                return (s, w, f, a, sink + out + obs.swing_ankle.sum()), None
+            f, acc = walker2d.com_filter_step(f, obs.com, walk.omega)
+            p = walker2d.zmp(f.pos, acc)
+            double = obs.swing[2] <= walk.double_support_height
+            out = walker2d.distance_outside_support(
+                p, obs.anchor[:2], obs.swing[:2], double, half
+            )
+            if stage == "+ ZMP":
+                return (s, w, f, a, sink + out), None
+            scored = t >= config.warmup_steps
+            a = fitness.accumulate(a, obs, out, params, scored, config)
+            return (s, w, f, a, sink), None
 
-        carry = (s0, w0, a0, jnp.zeros((), jnp.float32))
-        (_, _, a, sink), _ = jax.lax.scan(body, carry, jnp.arange(total))
+        carry = (c0.osc, c0.walker, c0.com_filter, a0, jnp.zeros((), jnp.float32))
+        (_, _, _, a, sink), _ = jax.lax.scan(body, carry, jnp.arange(total))
         if stage == "full":
             return fitness.terms_from(a, params, config.n_steps).sum()
         return sink
@@ -131,7 +142,7 @@ def _stage_fn(stage: str, config, params, osc):
     return jax.jit(jax.vmap(one))
 
 
-STAGES = ("oscillator", "+ gait", "+ kinematics", "+ walker", "full")
+STAGES = ("oscillator", "+ gait", "+ kinematics", "+ walker", "+ ZMP", "full")
 
 
 def profile(n: int, reps: int, config=None) -> dict:
@@ -300,7 +311,7 @@ def markdown(results: dict) -> str:
         f"{loop['jax_s_per_genome'] * 1e3:.2f} ms per genome (jitted JAX, "
         "N = 1 per call), extrapolated to N.",
         "",
-        f"Agreement with the float64 twin (fitness and all five terms within {TOL:g}):",
+        f"Agreement with the float64 twin (fitness and all six terms within {TOL:g}):",
         "",
         "| N | agree (f64 twin) | agree (f32 twin) | twin f32 != f64 (all; "
         "of the disagreeing) | switch within 1e-6 m (all; of the disagreeing, "

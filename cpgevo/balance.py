@@ -16,11 +16,11 @@ online, one step per 0.01 s control cycle, from the tilt sensor alone::
 * Hidden layer (p = ``hidden``, default 6): the sigmoid f.
 * Outputs (q = 2): ``O_k = output_range (2 sigma(O'_k) - 1)``, a sigmoid mapped
   to [-pi/2, pi/2]; O_0 drives both shoulder pitches, O_1 both shoulder rolls.
-* The error (NOTES.md 7): ``d_k - g_k(O_k)`` is the distance of the *tilt
-  sensor's* normalised reading in direction k from the desired ``d_k = 0.5``,
-  not the network's own output. ``f'(O'_k)`` is the derivative of the output
-  sigmoid, sigma(O'_k)(1 - sigma(O'_k)) (the fixed scale ``2 output_range`` of
-  the mapped output is absorbed in eta).
+* The error (docs/decisions.md, reading note 7): ``d_k - g_k(O_k)`` is the
+  distance of the *tilt sensor's* normalised reading in direction k from the
+  desired ``d_k = 0.5``, not the network's own output. ``f'(O'_k)`` is the
+  derivative of the output sigmoid, sigma(O'_k)(1 - sigma(O'_k)) (the fixed
+  scale ``2 output_range`` of the mapped output is absorbed in eta).
 * Eq. (20) is printed with ``s(t-1)``; the hidden layer's input is ``x(t)``,
   and ``s(t-1)`` is read as "the output of the previous layer" (the input
   layer), the standard back-propagation rule. Biases are updated as weights
@@ -60,7 +60,6 @@ from cpgevo.errors import ConfigError
 
 N_INPUTS = 2  # tilt pitch, tilt roll (m)
 N_OUTPUTS = 2  # arm pitch, arm roll (q)
-N_ARM_JOINTS = 4  # l_shoulder_pitch, l_shoulder_roll, r_shoulder_pitch, r_shoulder_roll
 
 
 @dataclasses.dataclass(frozen=True)

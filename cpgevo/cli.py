@@ -294,7 +294,7 @@ def _evolve_config(args):
 
 
 def _cmd_evolve(args):
-    from cpgevo import config, evolution
+    from cpgevo import artifacts, config, evolution, multihost
 
     cfg = _evolve_config(args)
     if args.print_config:
@@ -304,8 +304,8 @@ def _cmd_evolve(args):
         "runs", f"evolve-{cfg.preset}-seed{cfg.evolution.seed}"
     )
     result = evolution.evolve(cfg, out, progress=not args.no_progress, log=_log)
-    if result.status == "finished" and evolution.multihost.is_primary():
-        print(evolution.describe(out))
+    if result.status == "finished" and multihost.is_primary():
+        print(artifacts.describe(out))
     return result.exit_code
 
 
@@ -344,7 +344,7 @@ def _add_resume(sub):
 
 
 def _cmd_resume(args):
-    from cpgevo import config, evolution
+    from cpgevo import artifacts, config, evolution, multihost
 
     cfg = config.load(args.config) if args.config else None
     result = evolution.resume(
@@ -356,8 +356,8 @@ def _cmd_resume(args):
         progress=not args.no_progress,
         log=_log,
     )
-    if result.status == "finished" and evolution.multihost.is_primary():
-        print(evolution.describe(args.dir))
+    if result.status == "finished" and multihost.is_primary():
+        print(artifacts.describe(args.dir))
     return result.exit_code
 
 
@@ -384,7 +384,7 @@ def _add_sweep(sub):
 
 
 def _cmd_sweep(args):
-    from cpgevo import config, evolution
+    from cpgevo import artifacts, config, evolution, multihost
 
     sweep = config.load_sweep(args.config)
     if args.devices is not None:
@@ -392,8 +392,8 @@ def _cmd_sweep(args):
         sweep = dataclasses.replace(sweep, base=base)
     out = args.out or os.path.join("runs", f"sweep-{Path(args.config).stem}")
     result = evolution.run_sweep(sweep, out, progress=not args.no_progress, log=_log)
-    if result.status == "finished" and evolution.multihost.is_primary():
-        print(evolution.describe(out))
+    if result.status == "finished" and multihost.is_primary():
+        print(artifacts.describe(out))
     return result.exit_code
 
 
@@ -407,9 +407,9 @@ def _add_show(sub):
 
 
 def _cmd_show(args):
-    from cpgevo import evolution
+    from cpgevo import artifacts
 
-    print(evolution.describe(args.dir))
+    print(artifacts.describe(args.dir))
     return 0
 
 
@@ -481,7 +481,11 @@ def _cmd_walk(args):
     if f >= fitness.WORST_FITNESS:
         print(f"fitness: {f:g} (invalid walk: non-finite)")
     else:
-        print(f"fitness (Eq. 13, lower is better): {f:.5f}")
+        print(f"fitness (Eq. 13, paper weights, lower is better): {f:.5f}")
+        stable = fitness.default_params(weights=fitness.STABLE_WEIGHTS)
+        terms = result.terms[0]
+        f_stable = float(fitness.combine(terms, stable.weights))
+        print(f"stable fitness (+ ZMP term, quick/fast presets): {f_stable:.5f}")
     for term, value in zip(
         fitness.TERM_NAMES, np.asarray(result.terms[0]), strict=True
     ):

@@ -12,7 +12,7 @@ TOML layout (every section and key optional; values override the preset)::
     [run]                       # checkpoint_every, keep_checkpoints, chunk, ...
     [bounds]                    # weight_min, weight_max, gain_min, gain_max
     [fitness]                   # cpgevo.fitness.FitnessConfig fields
-    [fitness_params]            # weights (6), desired_speed, desired_step_length
+    [fitness_params]            # cpgevo.fitness.FitnessWeights fields
     [oscillator]                # cpgevo.oscillator.OscillatorParams fields
     [[sweep.runs]]              # sweeps only: name + fitness_params overrides
 
@@ -38,6 +38,16 @@ from cpgevo.errors import ConfigError, InputFileError, MissingPathError
 
 PRESETS = ("paper", "quick", "fast")
 N_TERMS = 6  # cpgevo.fitness.TERM_NAMES: Eq. (13)'s five and the ZMP term
+
+
+def __getattr__(name: str):
+    # ``config.FitnessWeights`` is the fitness's own class, imported only when
+    # asked for: this module does not import JAX when it is imported.
+    if name == "FitnessWeights":
+        from cpgevo import fitness
+
+        return fitness.FitnessWeights
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -90,24 +100,6 @@ class RunSettings:
 
 
 @dataclasses.dataclass(frozen=True)
-class FitnessWeights:
-    """The vmappable fitness params (Eq. 13 weights and the desired values).
-
-    Attributes:
-        weights: w_1..w_5 of Eq. (13), Table III {0.2, 0.3, 0.2, 0.2, 0.1},
-            and w_6 of the ZMP term (0 in the paper preset).
-        desired_speed: d_v of Eq. (8), m/s.
-        desired_step_length: d_l of Eq. (9), m.
-        step_height_cap: step height h (m) above which Eq. (10) earns no more.
-    """
-
-    weights: tuple[float, ...] = (0.2, 0.3, 0.2, 0.2, 0.1, 0.0)
-    desired_speed: float = 0.1
-    desired_step_length: float = 0.05
-    step_height_cap: float = 0.04
-
-
-@dataclasses.dataclass(frozen=True)
 class RunConfig:
     """Everything that defines a run (frozen, hashable, JSON-able)."""
 
@@ -116,7 +108,7 @@ class RunConfig:
     run: RunSettings
     bounds: Any  # cpgevo.genome.GenomeBounds
     fitness: Any  # cpgevo.fitness.FitnessConfig
-    fitness_params: FitnessWeights
+    fitness_params: Any  # cpgevo.fitness.FitnessWeights
     oscillator: Any  # cpgevo.oscillator.OscillatorParams
 
 
@@ -125,7 +117,7 @@ class SweepRun:
     """One member of a sweep: a name and its fitness params."""
 
     name: str
-    fitness_params: FitnessWeights
+    fitness_params: Any  # cpgevo.fitness.FitnessWeights
     seed: int
 
 
@@ -162,7 +154,7 @@ def _section_classes() -> dict[str, type]:
         "run": RunSettings,
         "bounds": genome.GenomeBounds,
         "fitness": fitness.FitnessConfig,
-        "fitness_params": FitnessWeights,
+        "fitness_params": fitness.FitnessWeights,
         "oscillator": oscillator.OscillatorParams,
     }
 
@@ -170,31 +162,14 @@ def _section_classes() -> dict[str, type]:
 def _defaults() -> dict[str, Any]:
     from cpgevo import fitness, genome, oscillator
 
-    fp = fitness.default_params()
     return {
         "evolution": EvolutionConfig(),
         "run": RunSettings(),
         "bounds": genome.GenomeBounds(),
         "fitness": fitness.default_config(),
-        "fitness_params": FitnessWeights(
-            **{
-                f.name: _f32(getattr(fp, f.name))
-                for f in dataclasses.fields(FitnessWeights)
-                if hasattr(fp, f.name)
-            }
-        ),
+        "fitness_params": fitness.FitnessWeights(),
         "oscillator": oscillator.default_params(),
     }
-
-
-def _f32(x):
-    """A float32 array as the shortest Python floats (0.2, not 0.200000003)."""
-    import numpy as np
-
-    a = np.asarray(x, np.float32)
-    if a.ndim:
-        return tuple(float(str(v)) for v in a)
-    return float(str(a[()]))
 
 
 # Preset overrides on top of the defaults, per section.
@@ -204,7 +179,8 @@ def _preset_overrides(name: str) -> dict[str, dict[str, Any]]:
     # Beyond the paper: Eq. (13) plus the ZMP term (docs/results.md).
     stable = {"weights": fitness.STABLE_WEIGHTS}
     if name == "paper":
-        # Table III: N_ind 5000, 30000 generations (NOTES.md), k = 1.
+        # Table III: N_ind 5000, 30000 generations (docs/decisions.md, Table III
+        # note), k = 1.
         return {
             "evolution": {"population": 5000, "generations": 30000, "children": 1},
             "run": {"checkpoint_every": 2000, "chunk": 1000, "log_every": 50},
@@ -377,58 +353,45 @@ def validate(cfg: RunConfig) -> RunConfig:
         f"run.devices must be >= 1, or 0 for every device, got {run.devices}",
     )
     validate_fitness_params(cfg.fitness_params, "fitness_params")
-    _validate_oscillator(cfg.oscillator)
-    _validate_fitness(cfg.fitness)
+    _validate_oscillator(cfg.oscillator)  # FitnessConfig checks itself when built
+    _validate_clearance(cfg.fitness)
     _check(
         cfg.preset in PRESETS, f"preset must be one of {PRESETS}, got {cfg.preset!r}"
     )
     return cfg
 
 
-def validate_fitness_params(fp: FitnessWeights, where: str) -> None:
+def validate_fitness_params(fp, where: str) -> None:
+    """``fp.validate(where)``: a ``cpgevo.fitness.FitnessWeights``'s own checks."""
+    from cpgevo import fitness
+
     _check(
-        len(fp.weights) == N_TERMS,
-        f"{where}.weights must have {N_TERMS} numbers, got {len(fp.weights)}",
+        type(fp) is fitness.FitnessWeights,
+        f"{where}: expected a cpgevo.fitness.FitnessWeights, got {type(fp).__name__}",
     )
-    _check(fp.desired_speed >= 0, f"{where}.desired_speed must be >= 0")
-    _check(fp.desired_step_length >= 0, f"{where}.desired_step_length must be >= 0")
-    _check(fp.step_height_cap >= 0, f"{where}.step_height_cap must be >= 0")
+    fp.validate(where)
 
 
 def _validate_oscillator(osc) -> None:
-    for name in ("tau_inner", "tau_adapt", "dt"):
-        if hasattr(osc, name):
-            v = getattr(osc, name)
-            _check(v > 0, f"oscillator.{name} must be > 0, got {v}")
-    if hasattr(osc, "b"):
-        _check(osc.b >= 0, f"oscillator.b must be >= 0, got {osc.b}")
-    if hasattr(osc, "n_substeps"):
-        n = osc.n_substeps
-        _check(n >= 1, f"oscillator.n_substeps must be >= 1, got {n}")
-    if hasattr(osc, "method"):
-        from cpgevo import oscillator
+    from cpgevo import oscillator
 
-        methods = getattr(oscillator, "METHODS", ("rk4", "euler"))
-        _check(
-            osc.method in methods,
-            f"oscillator.method must be one of {methods}, got {osc.method!r}"
-            f"{_suggest(osc.method, methods)}",
-        )
+    try:
+        oscillator.validate_params(osc)
+    except ConfigError as err:
+        hint = ""
+        if osc.method not in oscillator.METHODS:
+            hint = _suggest(osc.method, oscillator.METHODS)
+        raise ConfigError(f"oscillator.{err}{hint}") from None
 
 
-def _validate_fitness(fc) -> None:
-    for f in dataclasses.fields(fc):
-        v = getattr(fc, f.name)
-        if isinstance(v, int) and not isinstance(v, bool) and f.name.startswith("n_"):
-            _check(v >= 1, f"fitness.{f.name} must be >= 1, got {v}")
-    validator = getattr(__import__("cpgevo.fitness").fitness, "validate_config", None)
-    if validator is not None:
-        try:
-            validator(fc)
-        except ConfigError:
-            raise
-        except ValueError as err:
-            raise ConfigError(f"fitness: {err}") from None
+def _validate_clearance(fc) -> None:
+    """The crossing rule's clearance against the robot the walker uses."""
+    from cpgevo import walker2d
+
+    try:
+        walker2d.feet(walker2d.geometry(), fc.walk)
+    except ConfigError as err:
+        raise ConfigError(f"fitness.{err}") from None
 
 
 def preset(name: str) -> RunConfig:
@@ -528,7 +491,9 @@ def sweep_from_dict(base: RunConfig, sweep: Any) -> SweepConfig:
     runs = sweep["runs"]
     if not isinstance(runs, list) or not runs:
         raise ConfigError("sweep.runs: expected a non-empty list of tables")
-    fp_keys = [f.name for f in dataclasses.fields(FitnessWeights)]
+    from cpgevo import fitness
+
+    fp_keys = [f.name for f in dataclasses.fields(fitness.FitnessWeights)]
     out, names = [], set()
     for i, entry in enumerate(runs):
         where = f"sweep.runs[{i}]"
@@ -554,7 +519,7 @@ def sweep_from_dict(base: RunConfig, sweep: Any) -> SweepConfig:
                     f"{where}.{key}: unknown key{_suggest(key, valid)}; "
                     f"valid keys: {', '.join(valid)}"
                 )
-        fp = _build_section(where, FitnessWeights, base.fitness_params, entry)
+        fp = _build_section(where, fitness.FitnessWeights, base.fitness_params, entry)
         validate_fitness_params(fp, where)
         out.append(SweepRun(name=name, fitness_params=fp, seed=seed))
     return SweepConfig(base=base, runs=tuple(out))

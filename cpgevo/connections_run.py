@@ -83,14 +83,14 @@ def genes_source(path) -> Source:
 
 
 def _read_config(run_dir: Path) -> tuple[dict, Any]:
-    from cpgevo import config, evolution
+    from cpgevo import config, runfolder
 
-    path = run_dir / evolution.CONFIG_FILE
+    path = run_dir / runfolder.CONFIG_FILE
     if not run_dir.is_dir():
         raise MissingPathError(f"run folder not found: {run_dir}")
     if not path.is_file():
         raise MissingPathError(f"{run_dir} is not a run folder (no {path.name})")
-    record = evolution.read_json(path)
+    record = runfolder.read_json(path)
     if not isinstance(record, dict) or not isinstance(record.get("config"), dict):
         raise InputFileError(f"{path} is malformed (not a config.json of cpgevo)")
     try:
@@ -122,28 +122,28 @@ def _population(ckpt_dir: Path, member: int | None):
 def _sweep_checkpoint(member_dir: Path, record: dict):
     """``(checkpoints folder, member index)`` of a sweep member: the population
     lives in its sweep's stacked checkpoint; ``(None, None)`` if not found."""
-    from cpgevo import evolution
+    from cpgevo import runfolder
 
     for sweep_dir in (Path(str(record.get("sweep", ""))), member_dir.parent.parent):
-        path = sweep_dir / evolution.CONFIG_FILE
+        path = sweep_dir / runfolder.CONFIG_FILE
         if not path.is_file():
             continue
-        runs = evolution.read_json(path).get("runs", [])
+        runs = runfolder.read_json(path).get("runs", [])
         names = [r.get("name") for r in runs if isinstance(r, dict)]
         if member_dir.name in names:
-            return sweep_dir / evolution.CHECKPOINTS, names.index(member_dir.name)
+            return sweep_dir / runfolder.CHECKPOINTS, names.index(member_dir.name)
     return None, None
 
 
 def _run_source(run_dir: Path, record: dict, cfg, top_k: int | None) -> Source:
-    from cpgevo import evolution
+    from cpgevo import evolution, runfolder
 
-    best = run_dir / evolution.BEST_FILE
+    best = run_dir / runfolder.BEST_FILE
     name = str(run_dir)
     if top_k is None and best.is_file():
         genes, labels = genome.load_genes(best)[None], [name]
     else:
-        ckpt, member = run_dir / evolution.CHECKPOINTS, None
+        ckpt, member = run_dir / runfolder.CHECKPOINTS, None
         if record.get("kind") == "sweep-member":
             ckpt, member = _sweep_checkpoint(run_dir, record)
         pop = None if ckpt is None else _population(ckpt, member)

@@ -146,41 +146,82 @@ class FitnessParams:
         return dataclasses.replace(self, **changes)
 
 
+@dataclasses.dataclass(frozen=True)
+class FitnessWeights:
+    """The config form of :class:`FitnessParams` (frozen, hashable, JSON-able):
+    a run config's ``[fitness_params]`` and a sweep member's overrides.
+
+    The one place for the defaults: Table III's weights (ZMP weight 0),
+    d_v = 0.1 m/s, d_l = 0.05 m, h_cap = 0.04 m (docs/decisions.md). Two steps
+    per gait cycle of about 0.96 s at 0.05 m each is 0.104 m/s, so the two
+    targets agree for the default oscillator.
+
+    Attributes:
+        weights: w_1..w_5 of Eq. (13) and w_6 of the ZMP term, in
+            ``TERM_NAMES`` order.
+        desired_speed: d_v of Eq. (8), m/s.
+        desired_step_length: d_l of Eq. (9), m.
+        step_height_cap: step height h (m) above which Eq. (10) earns no more.
+    """
+
+    weights: tuple[float, ...] = DEFAULT_WEIGHTS
+    desired_speed: float = 0.1
+    desired_step_length: float = 0.05
+    step_height_cap: float = 0.04
+
+    def validate(self, where: str = "fitness_params") -> None:
+        """Raises ``ConfigError`` naming ``where.field``."""
+        if not isinstance(self.weights, tuple):  # hashable: a jit static argument
+            raise ConfigError(f"{where}.weights must be a tuple, got {self.weights!r}")
+        if len(self.weights) != N_TERMS:
+            raise ConfigError(
+                f"{where}.weights must have {N_TERMS} numbers, got {len(self.weights)}"
+            )
+        _check_values(
+            f"{where}.",
+            np.asarray(self.weights, np.float64),
+            *(getattr(self, n) for n in _DESIRED),
+        )
+
+    def to_params(self) -> FitnessParams:
+        """The float32 pytree the evaluation takes (validated)."""
+        params = FitnessParams(
+            **{
+                f.name: jnp.asarray(getattr(self, f.name), jnp.float32)
+                for f in dataclasses.fields(self)
+            }
+        )
+        validate_params(params)
+        return params
+
+
+_DESIRED = ("desired_speed", "desired_step_length", "step_height_cap")
+
+
 def default_config() -> FitnessConfig:
     return FitnessConfig()
 
 
-def default_params(
-    weights=DEFAULT_WEIGHTS,
-    desired_speed=0.1,
-    desired_step_length=0.05,
-    step_height_cap=0.04,
-) -> FitnessParams:
-    """Table III's weights (ZMP weight 0); d_v = 0.1 m/s, d_l = 0.05 m,
-    h_cap = 0.04 m.
+def default_params(**changes) -> FitnessParams:
+    """``FitnessWeights(**changes).to_params()``: the defaults of
+    :class:`FitnessWeights` with any of its fields changed."""
+    return dataclasses.replace(FitnessWeights(), **changes).to_params()
 
-    See docs/decisions.md.
 
-    Two steps per gait cycle of about 0.96 s at 0.05 m each is 0.104 m/s, so
-    the two targets agree for the default oscillator.
-    """
-    params = FitnessParams(
-        weights=jnp.asarray(weights, jnp.float32),
-        desired_speed=jnp.asarray(desired_speed, jnp.float32),
-        desired_step_length=jnp.asarray(desired_step_length, jnp.float32),
-        step_height_cap=jnp.asarray(step_height_cap, jnp.float32),
-    )
-    validate_params(params)
-    return params
+def _check_values(where, weights, *desired) -> None:
+    if not np.all(np.isfinite(weights)):
+        raise ConfigError(f"{where}weights must be finite, got {weights}")
+    for name, value in zip(_DESIRED, desired, strict=True):
+        if not (np.all(np.isfinite(value)) and np.all(np.asarray(value) >= 0)):
+            raise ConfigError(f"{where}{name} must be finite and >= 0, got {value}")
 
 
 def validate_params(params: FitnessParams) -> None:
-    """Raises ``ConfigError`` for non-finite or mis-shaped params (eager only)."""
+    """Raises ``ConfigError`` for non-finite, negative or mis-shaped params
+    (eager only)."""
     try:
         weights = np.asarray(params.weights)
-        speed = np.asarray(params.desired_speed)
-        length = np.asarray(params.desired_step_length)
-        cap = np.asarray(params.step_height_cap)
+        desired = [np.asarray(getattr(params, n)) for n in _DESIRED]
     except jax.errors.TracerArrayConversionError:
         return
     if weights.shape[-1:] != (N_TERMS,):
@@ -188,14 +229,7 @@ def validate_params(params: FitnessParams) -> None:
             f"fitness weights must have {N_TERMS} entries ({', '.join(TERM_NAMES)}), "
             f"got shape {weights.shape}"
         )
-    if not np.all(np.isfinite(weights)):
-        raise ConfigError(f"fitness weights must be finite, got {weights}")
-    if not np.all(np.isfinite(speed)):
-        raise ConfigError(f"desired_speed must be finite, got {speed}")
-    if not (np.all(np.isfinite(length)) and np.all(length >= 0)):
-        raise ConfigError(f"desired_step_length must be finite and >= 0, got {length}")
-    if not (np.all(np.isfinite(cap)) and np.all(cap >= 0)):
-        raise ConfigError(f"step_height_cap must be finite and >= 0, got {cap}")
+    _check_values("fitness ", weights, *desired)
 
 
 class FitnessResult(NamedTuple):

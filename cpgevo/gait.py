@@ -1,12 +1,12 @@
 """Oscillator outputs to the 12 leg joint targets: Eqs. (4)-(6).
 
 Joint angles are differences of neuron pairs, ``theta = mu * (y_a - y_b)``
-(Eq. 4, NOTES.md 3). Which hip pair drives pitch and which drives roll, and
-which gain gene scales which, is not fixed by Table I (its hip block is
-symmetric under relabelling the pairs) and the paper states it two ways. A
-:class:`Reading` is that choice as data; :data:`READINGS` names the ones
-offered and :data:`DEFAULT_READING` is the one chosen from the evidence of
-docs/decisions.md ("The joint reading"). For reading ``section3a`` (the
+(Eq. 4; docs/decisions.md, reading note 3). Which hip pair drives pitch and
+which drives roll, and which gain gene scales which, is not fixed by Table I
+(its hip block is symmetric under relabelling the pairs) and the paper states
+it two ways. A :class:`Reading` is that choice as data; :data:`READINGS` names
+the ones offered and :data:`DEFAULT_READING` is the one chosen from the
+evidence of docs/decisions.md ("The joint reading"). For reading ``section3a`` (the
 default)::
 
     neurons 1-2   left hip roll     gain G51 (hip-x)

@@ -1,10 +1,12 @@
 """The 53-gene chromosome: Table I's interconnection map and Eq. (7).
 
-Genes 1..50 are connection weights, genes 51..53 joint gains (hip pitch,
-hip roll, knee; the abstract's order, NOTES.md 3). A weight gene ``<= 0`` means
-"no connection" (Eq. 7). In code the genes are indexed 0..52.
+Genes 1..50 are connection weights, genes 51..53 joint gains (which joint
+each scales is the joint reading's: ``gait.Reading.gain_names``). A weight gene
+``<= 0`` means "no connection" (Eq. 7; docs/decisions.md, reading note 2). In
+code the genes are indexed 0..52.
 
-``TABLE_I`` is the corrected Table I of NOTES.md, printed orientation: rows are
+``TABLE_I`` is the corrected Table I (docs/decisions.md, "Reading notes"),
+printed orientation: rows are
 the source neuron j, columns the destination neuron i, entries the gene number
 (0 = always unconnected). ``decode`` returns ``W`` with destination rows, the
 transpose of the printed table, so that ``W @ y`` is the input sum of Eq. (1).
@@ -25,7 +27,6 @@ from cpgevo.errors import ConfigError, InputFileError, MissingPathError
 N_GENES = 53
 N_WEIGHT_GENES = 50
 N_GAINS = 3
-GAIN_NAMES = ("hip_pitch", "hip_roll", "knee")
 
 # fmt: off
 TABLE_I = np.array([
@@ -44,7 +45,7 @@ TABLE_I = np.array([
     [0,  0,  0,  0,  0,  0,  0,  0, 47, 50, 45,  0],   # src 12
 ], dtype=np.int32)
 
-# The corrected Table IV (NOTES.md), same orientation as TABLE_I.
+# The corrected Table IV (docs/decisions.md, "Reading notes"), oriented as TABLE_I.
 TABLE_IV = np.array([
     [0, 0, 0, 0, 2.09, 0, 3.07, 0.87, 0, 1.23, 1.02, 1.09],
     [0, 0, 3.45, 0, 1.96, 0, 3.50, 2.21, 0.92, 2.92, 0, 0],

@@ -44,6 +44,7 @@ import numpy as np
 from mujoco import mjx
 
 from cpgevo import gait, genome, oscillator
+from cpgevo.controller import Controller
 from cpgevo.errors import ConfigError
 from cpgevo.robot import MIN_SOLE_GAP, Robot, foot_geometry, load_robot
 
@@ -199,8 +200,9 @@ def _uncommitted(tree):
     """``tree`` with its arrays copied to uncommitted device arrays.
 
     ``mjx.put_model`` / ``put_data`` commit every array to a device. A reset
-    from uncommitted keys then mixed committed (the standing data) and
-    uncommitted leaves, while a jitted rollout returns all of them committed:
+    from uncommitted keys then mixed committed leaves (the standing data, or
+    with ``init_noise`` what ``mjx.forward`` computes from the model) with
+    uncommitted ones, while a jitted rollout returns all of them committed:
     its second call, fed the state it returned, compiled again. Uncommitted
     in, uncommitted out keeps one signature (jit does not commit its outputs
     for closed-over constants).
@@ -342,8 +344,9 @@ class HumanoidEnv:
           ``(osc_state, ctrl[nu])``: leg targets from Eqs. (4)-(6), arm targets
           ``arm_action`` clipped to the shoulder ranges.
         """
-        osc, y = oscillator.step_control(state.W, self.osc_params, state.osc)
-        q_leg = gait.leg_targets(y, state.mu, self.config.reading, self.feet)
+        legs = Controller(osc=self.osc_params, reading=self.config.reading,
+                          feet=self.feet)  # fmt: skip
+        osc, _, q_leg = legs.step(state.W, state.mu, state.osc)
         arms = jnp.clip(
             jnp.asarray(arm_action, jnp.float32), self._arm_lo, self._arm_hi
         )

@@ -8,7 +8,8 @@ For each neuron i of the 12::
 
 ``W[..., i, j]`` is the weight from neuron j to neuron i (destination rows,
 source columns); positive weights inhibit. The paper prints Eq. (1) with
-``+x_i``, which diverges; Matsuoka's form with ``-x_i`` is used (NOTES.md 1).
+``+x_i``, which diverges; Matsuoka's form with ``-x_i`` is used
+(docs/decisions.md, reading note 1).
 The paper's Table II lists ``tau = 12.0, tau' = 1.2``; only the assignment
 ``tau_inner = 1.2`` (the paper's tau_i, inner state) and ``tau_adapt = 12.0``
 (the paper's tau_r, adaptation) makes the Table IV network oscillate.
@@ -189,12 +190,10 @@ def simulate(W, params: OscillatorParams, n_steps: int, state0=None):
 
 def _check_static(params: OscillatorParams) -> None:
     if params.method not in METHODS:
-        raise ConfigError(
-            f"oscillator method must be one of {METHODS}, got {params.method!r}"
-        )
+        raise ConfigError(f"method must be one of {METHODS}, got {params.method!r}")
     if not isinstance(params.n_substeps, int | np.integer) or params.n_substeps < 1:
         raise ConfigError(
-            f"n_substeps must be a positive integer, got {params.n_substeps!r}"
+            f"n_substeps must be an integer >= 1, got {params.n_substeps!r}"
         )
 
 
@@ -224,14 +223,23 @@ def validate(W, params: OscillatorParams, n_steps: int, state0=None) -> None:
                 raise ConfigError(
                     f"state0.{name} must have shape [..., 12], got {shape}"
                 )
+    validate_params(params)
+
+
+def validate_params(params: OscillatorParams) -> None:
+    """Check the constants and the integrator; raises ``ConfigError`` naming the
+    field (``dt must be > 0 ...``). Values are checked only when concrete."""
+    _check_static(params)
     for name in ("tau_inner", "tau_adapt", "dt"):
         value = _concrete(getattr(params, name))
         if value is not None and not (np.all(np.isfinite(value)) and np.all(value > 0)):
-            raise ConfigError(f"{name} must be positive and finite, got {value}")
-    for name in ("b", "tonic"):
-        value = _concrete(getattr(params, name))
-        if value is not None and not np.all(np.isfinite(value)):
-            raise ConfigError(f"{name} must be finite, got {value}")
+            raise ConfigError(f"{name} must be > 0 and finite, got {value}")
+    b = _concrete(params.b)
+    if b is not None and not (np.all(np.isfinite(b)) and np.all(b >= 0)):
+        raise ConfigError(f"b must be >= 0 and finite, got {b}")
+    tonic = _concrete(params.tonic)
+    if tonic is not None and not np.all(np.isfinite(tonic)):
+        raise ConfigError(f"tonic must be finite, got {tonic}")
 
 
 def rising_crossings(signal: np.ndarray, dt: float = 1.0) -> np.ndarray:

@@ -34,7 +34,8 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from cpgevo import checkpoint, fitness, gait, genome, humanoid, oscillator, walker2d
+from cpgevo import checkpoint, fitness, genome, humanoid, oscillator, walker2d
+from cpgevo.controller import Controller
 from cpgevo.errors import ConfigError, InputFileError, MissingPathError
 
 DT = oscillator.CONTROL_PERIOD_S
@@ -284,16 +285,8 @@ def servo_targets(env: humanoid.HumanoidEnv, genes, n_steps: int) -> np.ndarray:
 
 
 def _targets(genes, osc, reading, feet, n_steps):
-    def one(g):
-        W, mu = genome.decode(g)
-
-        def body(s, _):
-            s, y = oscillator.step_control(W, osc, s)
-            return s, gait.leg_targets(y, mu, reading, feet)
-
-        return jax.lax.scan(body, oscillator.default_state(), None, length=n_steps)[1]
-
-    return jax.vmap(one)(genes)
+    legs = Controller(osc=osc, reading=reading, feet=feet)
+    return jax.vmap(lambda g: legs.rollout(*legs.decode(g), n_steps))(genes)
 
 
 _targets_jit = jax.jit(_targets, static_argnums=(2, 4))

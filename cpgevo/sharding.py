@@ -44,11 +44,6 @@ from cpgevo.errors import ConfigError
 AXIS = "batch"
 
 
-def available_devices() -> int:
-    """How many devices ``jax.devices()`` offers (all processes together)."""
-    return jax.device_count()
-
-
 def resolve_devices(n: int | None = None) -> list:
     """The first ``n`` devices (0 or None: all); ConfigError outside 1..all."""
     devices = jax.devices()

@@ -9,7 +9,8 @@ individual of the population, builds one child by *elitist crossover* and
 
 with one ``r ~ U(0, r_max)`` (``r_max = 0.5``) per child, one ``r_j ~ U(0, 1)``
 per gene, ``t`` the current generation (0-based) and ``N_gen`` the run's total
-number of generations, so the annealing factor stays in (0, 1] (NOTES.md, 6).
+number of generations, so the annealing factor stays in (0, 1]
+(docs/decisions.md, reading note 6).
 The child is clipped to the gene bounds.
 
 The batched form makes ``k = n_children`` children per generation from the same

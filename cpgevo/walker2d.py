@@ -31,6 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from cpgevo import gait, genome, oscillator
+from cpgevo.controller import Controller
 from cpgevo.errors import ConfigError
 from cpgevo.robot import MIN_SOLE_GAP, Robot, foot_geometry, load_robot
 
@@ -164,7 +165,10 @@ def _axis_rotation(axis: np.ndarray, angle):
     )
     kk = k @ k
     s, c = jnp.sin(angle)[..., None, None], jnp.cos(angle)[..., None, None]
-    return np.eye(3, dtype=np.float32) + s * k + (1.0 - c) * kk
+    # Constants with the batch axes made explicit (rank-promotion safe).
+    lead = (1,) * (s.ndim - 2)
+    eye = np.eye(3, dtype=np.float32).reshape(lead + (3, 3))
+    return eye + s * k.reshape(lead + (3, 3)) + (1.0 - c) * kk.reshape(lead + (3, 3))
 
 
 def _mat(a, b):
@@ -342,32 +346,35 @@ def _box_distance(d, half):
     return jnp.sqrt(jnp.sum(e * e, axis=-1))
 
 
-def distance_outside_support(p, support, other, double, half, iters: int = 24):
+def distance_outside_support(p, support, other, double, half):
     """How far (m) the point ``p[2]`` lies outside the support polygon.
 
     ``support[2]`` and ``other[2]`` are the sole centres (the soles are level,
     axis-aligned rectangles of half size ``half[2]``); in double support
     (``double``) the polygon is the convex hull of both rectangles, the
     Minkowski sum of one rectangle and the segment between the centres, so the
-    distance is ``min_t |p - c(t)|_box`` over that segment (convex in ``t``:
-    a ternary search of ``iters`` steps).
+    distance is ``f(t) = |q - t d|_box`` minimised over ``t`` in [0, 1]
+    (``q = p - support``, ``d = other - support``). ``f^2`` is piecewise
+    quadratic in ``t``, its pieces bounded where a coordinate of ``q - t d``
+    crosses ``+-half``; the minimum is at a piece boundary, at a corner's
+    closest approach, or at an end, so evaluating ``f`` at those candidates is
+    exact (no iteration, so no comparison that rounding could flip).
     """
-    seg = other - support
-
-    def dist(t):
-        return _box_distance(p - support - t * seg, half)
-
-    def narrow(_, lohi):
-        lo, hi = lohi
-        a, b = lo + (hi - lo) / 3.0, hi - (hi - lo) / 3.0
-        left_is_lower = dist(a) < dist(b)
-        return jnp.where(left_is_lower, lo, a), jnp.where(left_is_lower, b, hi)
-
-    lo, hi = jax.lax.fori_loop(
-        0, iters, narrow, (jnp.zeros((), jnp.float32), jnp.ones((), jnp.float32))
-    )
-    hull = jnp.minimum(dist(0.5 * (lo + hi)), jnp.minimum(dist(0.0), dist(1.0)))
-    return jnp.where(double, hull, dist(0.0))
+    q = p - support
+    d = other - support
+    dd = jnp.sum(d * d)
+    safe = jnp.where(dd > 0, dd, 1.0)
+    # Coordinate crossings: q_i - t d_i = +-half_i.
+    ds = jnp.where(d != 0, d, 1.0)
+    cross = jnp.concatenate([(q - half) / ds, (q + half) / ds])
+    cross = jnp.where(jnp.concatenate([d, d]) != 0, cross, 0.0)
+    # Closest approach of the segment to each of the four corners.
+    corners = jnp.stack([half * np.array(s, np.float32)
+                         for s in ((1, 1), (1, -1), (-1, 1), (-1, -1))])  # fmt: skip
+    near = (q[None, :] - corners) @ d / safe
+    t = jnp.clip(jnp.concatenate([jnp.array([0.0, 1.0]), cross, near]), 0.0, 1.0)
+    hull = jnp.min(_box_distance(q[None, :] - t[:, None] * d[None, :], half))
+    return jnp.where(double, hull, _box_distance(q, half))
 
 
 class WalkCarry(NamedTuple):
@@ -390,12 +397,16 @@ class WalkStep(NamedTuple):
     zmp_outside: jax.Array
 
 
+def controller(geom: Geometry, settings: WalkSettings, osc_params=None) -> Controller:
+    """The gait controller of a walk: the settings' reading, the crossing rule
+    with the settings' clearance, ``osc_params`` (default constants if None)."""
+    osc = oscillator.default_params() if osc_params is None else osc_params
+    return Controller(osc=osc, reading=settings.reading, feet=feet(geom, settings))
+
+
 def walk_start(geom: Geometry, settings: WalkSettings, mu) -> WalkCarry:
     """The oscillator's start state, the walker standing on its start pose."""
-    osc0 = oscillator.default_state()
-    q0 = gait.leg_targets(
-        oscillator.output(osc0.x), mu, settings.reading, feet(geom, settings)
-    )
+    osc0, q0 = controller(geom, settings).start(mu)
     walker0 = init(geom, q0)
     com0 = walker0.trunk + leg_kinematics(geom, q0).com
     return WalkCarry(osc=osc0, walker=walker0, com_filter=com_filter_init(com0))
@@ -404,8 +415,7 @@ def walk_start(geom: Geometry, settings: WalkSettings, mu) -> WalkCarry:
 def walk_step(geom: Geometry, settings: WalkSettings, osc_params, W, mu, carry):
     """One 0.01 s control step: oscillator -> joint targets (reading, crossing
     rule) -> walker -> ZMP. Returns ``(carry, WalkStep)``."""
-    osc_state, y = oscillator.step_control(W, osc_params, carry.osc)
-    q = gait.leg_targets(y, mu, settings.reading, feet(geom, settings))
+    osc_state, y, q = controller(geom, settings, osc_params).step(W, mu, carry.osc)
     walker, obs = step(geom, carry.walker, q)
     com_filter, acc = com_filter_step(carry.com_filter, obs.com, settings.omega)
     p = zmp(com_filter.pos, acc)

@@ -16,7 +16,7 @@ import argparse
 import os
 from pathlib import Path
 
-from cpgevo import config, evolution, jaxcache
+from cpgevo import artifacts, config, evolution, jaxcache, runfolder
 
 HERE = Path(__file__).resolve().parent
 CONFIG = HERE / "evolve_structure.toml"
@@ -52,12 +52,12 @@ def main(
         },
     )
     out = Path(out)
-    if (out / evolution.CONFIG_FILE).exists():
+    if (out / runfolder.CONFIG_FILE).exists():
         result = evolution.resume(out, cfg=cfg, progress=progress)
     else:
         result = evolution.evolve(cfg, out, progress=progress)
     if result.status == "finished":
-        print(evolution.describe(out))
+        print(artifacts.describe(out))
     return out
 
 

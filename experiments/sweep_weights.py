@@ -14,7 +14,7 @@ import argparse
 import os
 from pathlib import Path
 
-from cpgevo import config, evolution, jaxcache
+from cpgevo import config, evolution, jaxcache, runfolder
 
 HERE = Path(__file__).resolve().parent
 CONFIG = HERE / "sweep_weights.toml"
@@ -41,7 +41,7 @@ def main(
     )
     sweep = config.SweepConfig(base=base, runs=sweep.runs)
     out = Path(out)
-    if (out / evolution.CONFIG_FILE).exists():
+    if (out / runfolder.CONFIG_FILE).exists():
         result = evolution.resume(out, cfg=base, progress=progress)
     else:
         result = evolution.run_sweep(sweep, out, progress=progress)

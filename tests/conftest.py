@@ -5,15 +5,10 @@ import os
 import jax
 import pytest
 
+from cpgevo import jaxcache
+
 jax.config.update("jax_numpy_rank_promotion", "raise")
-jax.config.update(
-    "jax_compilation_cache_dir",
-    os.environ.get(
-        "CPGEVO_JAX_CACHE",
-        os.path.join(os.path.expanduser("~"), ".cache", "cpgevo", "jax"),
-    ),
-)
-jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+jaxcache.setup()  # $CPGEVO_JAX_CACHE (``off`` disables it), as the CLI does
 
 
 @pytest.fixture(scope="session")

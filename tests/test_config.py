@@ -227,3 +227,12 @@ def test_cli_help_names_every_key(capsys):
         if isinstance(values, dict):
             for key in values:
                 assert f"{key} = " in out, key
+
+
+def test_clearance_beyond_the_standing_gap_is_refused_before_the_run():
+    """A crossing-rule clearance no gait could stand with is a config error
+    (not a failure inside the first evaluation)."""
+    with pytest.raises(ConfigError, match=r"fitness\.foot_clearance .*standing gap"):
+        config.from_dict({"preset": "quick", "fitness": {"foot_clearance": 0.03}})
+    ok = config.from_dict({"preset": "quick", "fitness": {"foot_clearance": 0.02}})
+    assert ok.fitness.foot_clearance == 0.02

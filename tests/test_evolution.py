@@ -13,7 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cpgevo import checkpoint, config, evolution
+from cpgevo import artifacts, checkpoint, config, evolution, memory, runfolder
 from cpgevo.errors import CheckpointError, ConfigError, MissingPathError, RunLockedError
 
 
@@ -77,7 +77,7 @@ def test_run_folder_contents(tmp_path):
     d = tmp_path / "r"
     assert res.status == "finished" and res.exit_code == 0 and res.generation == 30
     assert checkpoint.list_steps(d / "checkpoints") == [20, 30]
-    rows = evolution.read_metrics(d / "metrics.jsonl")
+    rows = runfolder.read_metrics(d / "metrics.jsonl")
     assert [r["generation"] for r in rows] == [0, 5, 10, 15, 20, 25, 30]
     assert set(rows[1]) >= {"best", "mean", "terms", "diversity"}
     best = [r["best"] for r in rows]
@@ -92,7 +92,7 @@ def test_run_folder_contents(tmp_path):
         json.loads((d / "config.json").read_text())["config"]["evolution"]["population"]
         == 12
     )
-    text = evolution.describe(d)
+    text = artifacts.describe(d)
     assert "generation 30 of 30" in text and "best fitness" in text
 
 
@@ -196,7 +196,7 @@ def test_existing_missing_and_locked_folders(tmp_path):
     with pytest.raises(MissingPathError, match="not found"):
         again(tmp_path / "nope")
     with pytest.raises(MissingPathError, match="not a run folder"):
-        evolution.describe(tmp_path)
+        artifacts.describe(tmp_path)
     with checkpoint.RunLock(d):
         with pytest.raises(RunLockedError, match="another process"):
             again(d)
@@ -204,7 +204,7 @@ def test_existing_missing_and_locked_folders(tmp_path):
 
 def test_k_children_batched(tmp_path):
     res = run(tiny(evolution={"children": 4}), tmp_path / "r")
-    rows = evolution.read_metrics(tmp_path / "r" / "metrics.jsonl")
+    rows = runfolder.read_metrics(tmp_path / "r" / "metrics.jsonl")
     assert res.status == "finished" and rows[-1]["best"] <= rows[0]["best"]
 
 
@@ -215,7 +215,7 @@ def sweep_cfg():
         {
             "runs": [
                 {"name": "table3"},
-                {"name": "speed", "weights": [1.0, 0.1, 0.1, 0.1, 0.1], "seed": 7},
+                {"name": "speed", "weights": [1.0, 0.1, 0.1, 0.1, 0.1, 0.0], "seed": 7},
             ]
         },
     )
@@ -248,7 +248,7 @@ def test_sweep_equals_single_runs(tmp_path):
         b = json.loads((tmp_path / "s" / "runs" / r.name / "best.json").read_text())
         np.testing.assert_allclose(a["genes"], b["genes"], rtol=0, atol=1e-6)
         assert a["fitness"] == pytest.approx(b["fitness"], rel=1e-6)
-    assert "table3" in evolution.describe(tmp_path / "s")
+    assert "table3" in artifacts.describe(tmp_path / "s")
 
 
 def test_sweep_resume_equals_uninterrupted(tmp_path):
@@ -338,18 +338,18 @@ def test_huge_population_is_refused_before_anything_is_written(tmp_path, capsys)
 
 
 def test_memory_estimate_scales_with_population_and_runs(monkeypatch):
-    monkeypatch.setattr(evolution, "available_memory", lambda: 8 * 2**30)
+    monkeypatch.setattr(memory, "available_memory", lambda: 8 * 2**30)
     for name in config.PRESETS:  # N <= 5000: far below
-        evolution.check_memory(config.preset(name))
+        memory.check_memory(config.preset(name))
     here = os.path.dirname(__file__)
     toml = os.path.join(here, "..", "experiments", "sweep_weights.toml")
-    evolution.check_memory(config.load_sweep(toml).base, 5)
+    memory.check_memory(config.load_sweep(toml).base, 5)
     cfg = tiny(evolution={"population": 1_000_000})
-    evolution.check_memory(cfg)  # about 2.9 GiB
+    memory.check_memory(cfg)  # about 2.9 GiB
     with pytest.raises(ConfigError, match=r"x 4 runs .* fits x 4 runs is about"):
-        evolution.check_memory(cfg, n_runs=4)
-    monkeypatch.setattr(evolution, "available_memory", lambda: None)
-    evolution.check_memory(cfg, n_runs=1000)  # unknown: no check
+        memory.check_memory(cfg, n_runs=4)
+    monkeypatch.setattr(memory, "available_memory", lambda: None)
+    memory.check_memory(cfg, n_runs=1000)  # unknown: no check
 
 
 @pytest.mark.parametrize("content", ["{torn", "[1, 2]", '{"fitness": 1}'])
@@ -358,7 +358,7 @@ def test_corrupt_best_json_is_shown_around_and_rebuilt_by_resume(tmp_path, conte
     run(tiny(), d)
     good = json.loads((d / "best.json").read_text())
     (d / "best.json").write_text(content)
-    text = evolution.describe(d)
+    text = artifacts.describe(d)
     assert "generation 30 of 30" in text and "checkpoints [20, 30]" in text
     assert "best fitness so far" in text and "not finished" not in text
     assert f"best.json is {'unreadable' if content == '{torn' else 'malformed'}" in text
@@ -376,9 +376,9 @@ def test_corrupt_member_best_json_points_to_the_sweep(tmp_path):
     good = (member / "best.json").read_text()
     (member / "best.json").write_text("")
     (s / "summary.json").write_text("{")
-    assert f"`cpgevo resume {s}` rebuilds it" in evolution.describe(member)
-    text = evolution.describe(s)
+    assert f"`cpgevo resume {s}` rebuilds it" in artifacts.describe(member)
+    text = artifacts.describe(s)
     assert "summary.json is unreadable" in text and "speed: " in text
     assert evolution.resume(s, **kw).status == "finished"
     assert (member / "best.json").read_text() == good
-    assert "speed: best" in evolution.describe(s)
+    assert "speed: best" in artifacts.describe(s)

@@ -53,7 +53,7 @@ def test_sweep_weights_tiny(tmp_path):
     out = sweep_weights.main(tmp_path / "sweep", overrides=TINY, progress=False)
     summary = json.loads((out / "summary.json").read_text())
     names = [r["name"] for r in summary["runs"]]
-    assert names == ["table3", "speed", "step", "balance", "faster"]
+    assert names == ["table3", "speed", "step", "balance", "faster", "stable"]
     for name in names:
         best = json.loads((out / "runs" / name / "best.json").read_text())
         assert best["generation"] == 6

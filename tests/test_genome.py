@@ -1,4 +1,4 @@
-"""The gene map (Table I, Eq. 7) against the corrected tables of NOTES.md."""
+"""The gene map (Table I, Eq. 7) against the corrected tables (docs/decisions.md)."""
 
 import jax
 import jax.numpy as jnp
@@ -11,7 +11,7 @@ from hypothesis.extra.numpy import arrays
 from cpgevo import genome
 from cpgevo.errors import ConfigError
 
-# NOTES.md's gene list for Table IV, written out independently of genome.py.
+# The reading notes' Table IV genes, written out independently of genome.py.
 TABLE_IV_GENES = {
     4: 2.09, 6: 3.07, 7: 0.87, 9: 3.45, 11: 1.96, 13: 3.50, 14: 2.21, 15: 1.65,
     17: 1.58, 18: 0.67, 19: 0.43, 20: 1.50, 21: 0.23, 25: 1.39, 28: 0.51,
@@ -29,7 +29,7 @@ def test_table_i_structure():
     assert np.all(t[8:, :8] == 0)  # knee neurons never drive hip neurons
     # The text's example: G41 is the weight from 1 to 12 and from 5 to 10.
     assert t[0, 11] == 41 and t[4, 9] == 41
-    # NOTES.md's corrections: row 1 col 9 and row 5 col 11 are G29.
+    # The reading notes' corrections: row 1 col 9 and row 5 col 11 are G29.
     assert t[0, 8] == 29 and t[4, 10] == 29
     # Leg swap symmetry: entry (src, dst) equals (swap src, swap dst).
     s = genome.LEG_SWAP

@@ -143,7 +143,9 @@ def test_step_targets_time_and_shapes(env, step, state0):
     np.testing.assert_allclose(new.osc.x, osc.x, atol=1e-6)
     ctrl = np.asarray(new.data.ctrl)
     np.testing.assert_allclose(
-        ctrl[r.leg_actuator], gait.leg_targets(y, state0.mu), atol=1e-6
+        ctrl[r.leg_actuator],
+        gait.leg_targets(y, state0.mu, env.config.reading, env.feet),
+        atol=1e-6,
     )
     np.testing.assert_allclose(
         ctrl[r.arm_actuator], [0.3, -0.2, r.arm_range[2, 1], r.arm_range[3, 0]]
@@ -438,15 +440,18 @@ def test_make_rollout_rejects_bad_batch_size(env):
 
 
 @pytest.mark.slow
-def test_grouped_rollout_matches_vmap(env):
-    """``batch_size`` groups (lax.map) give the results of one vmap."""
-    genes = jnp.stack([genome.paper_genome()] * 4)
-    genes = genes.at[:, 50].set(jnp.array([0.8, 1.0, 1.5, 2.0]))
-    states = jax.vmap(env.reset)(jax.random.split(jax.random.key(2), 4), genes)
-    a = humanoid.make_rollout(env, 5)(states, None)
-    b = humanoid.make_rollout(env, 5, batch_size=2)(states, None)
+def test_grouped_rollout_matches_vmap(env, rollout20):
+    """``batch_size`` groups (lax.map) give the results of one vmap.
+
+    Two robots in two groups against the shared 2-robot vmap (one compile
+    fewer than a fresh reference)."""
+    genes = jnp.stack([genome.paper_genome()] * 2)
+    genes = genes.at[:, 50].set(jnp.array([0.8, 1.5]))
+    states = jax.vmap(env.reset)(jax.random.split(jax.random.key(2), 2), genes)
+    a = rollout20(states, None)
+    b = humanoid.make_rollout(env, 20, trace=True, batch_size=1)(states, None)
     for x, y in zip(jax.tree.leaves(a[2]), jax.tree.leaves(b[2]), strict=True):
         # float32 rounding differs with the vectorisation width
         np.testing.assert_allclose(x, y, rtol=1e-3, atol=1e-4)
     with pytest.raises(ConfigError, match="groups"):
-        humanoid.make_rollout(env, 5, batch_size=3)(states, None)
+        humanoid.make_rollout(env, 20, trace=True, batch_size=3)(states, None)

@@ -127,7 +127,7 @@ def test_table_iv_oscillates_in_antiphase():
     theta = np.asarray(gait.oscillator_angles(y, np.asarray(genome.PAPER_GAINS)))
     dt = osc.CONTROL_PERIOD_S
     period_units = osc.measure_period(theta[:, 0]) * float(params.time_per_control_step)
-    # NOTES.md: a period of about 23 oscillator time units.
+    # docs/decisions.md, Table II note: a period of about 23 oscillator time units.
     assert 21.0 < period_units < 25.0
     period_s = osc.measure_period(theta[:, 0], dt)
     assert 0.6 < period_s < 1.2  # the documented gait-cycle range
@@ -135,7 +135,7 @@ def test_table_iv_oscillates_in_antiphase():
         assert osc.phase_lag(theta[:, left], theta[:, right], dt) == pytest.approx(
             0.5, abs=0.03
         )
-    # NOTES.md's peak-to-peak of y_{2n+1} - y_{2n+2}: hips 0.26 and 0.19, knees 0.18.
+    # Table II note: peak-to-peak y_{2n+1} - y_{2n+2}, hips 0.26 and 0.19, knees 0.18.
     d = y[1500:, 0::2] - y[1500:, 1::2]
     np.testing.assert_allclose(
         np.ptp(d, axis=0), [0.26, 0.19, 0.26, 0.19, 0.18, 0.18], atol=0.02

@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cpgevo import checkpoint, cli, config, evolution
+from cpgevo import checkpoint, cli, config, evolution, runfolder
 from cpgevo.errors import ConfigError, InputFileError, MissingPathError
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -137,7 +137,7 @@ def steps(run: Path) -> list[int]:
 
 
 def metrics_generations(run: Path) -> list[int]:
-    return [r["generation"] for r in evolution.read_metrics(run / "metrics.jsonl")]
+    return [r["generation"] for r in runfolder.read_metrics(run / "metrics.jsonl")]
 
 
 def assert_same_result(ref: Path, run: Path):
@@ -400,7 +400,7 @@ def test_full_disk_mid_run_leaves_folder_resumable(
                     raise enospc
             return open(path, *args, **kw)
 
-        monkeypatch.setattr(evolution, "open", fake_open, raising=False)
+        monkeypatch.setattr(runfolder, "open", fake_open, raising=False)
     argv = ["evolve", "--config", str(toml), "--out", str(out), "--no-progress"]
     assert cli.main(argv) == 2
     err = capfd.readouterr().err
@@ -424,14 +424,17 @@ def test_full_disk_mid_run_leaves_folder_resumable(
 @pytest.mark.slow
 def test_real_write_failure_is_one_line_and_resumable(reference, tmp_path):
     # A real I/O error through orbax and tensorstore, not a monkeypatch: the
-    # kernel refuses to grow any file past 1 KiB (RLIMIT_FSIZE, EFBIG), as a
+    # kernel refuses to grow any file past LIMIT bytes (RLIMIT_FSIZE, EFBIG), as a
     # full disk refuses with ENOSPC. tensorstore raises it as a ValueError
     # "[os_error_code='27']", which once escaped as a traceback, and orbax's
     # threads printed "Event loop is closed" tracebacks around the error.
     cfg = tmp_path / "quiet.toml"  # metrics stay small: only orbax hits the limit
     cfg.write_text(TINY_TOML.replace("log_every = 4", f"log_every = {TOTAL}"))
     # The compile cache is read but never written under the limit (an entry
-    # cut at 1 KiB would poison it): nothing is big enough to be stored.
+    # cut at LIMIT would poison it): nothing is big enough to be stored.
+    # LIMIT lets config.json (about 1.0 KiB) through and stops the first
+    # checkpoint (orbax's _METADATA alone is about 1.3 KiB).
+    limit = 1152
     cache = Path(
         os.environ.get("CPGEVO_JAX_CACHE", Path.home() / ".cache" / "cpgevo" / "jax")
     )
@@ -442,7 +445,7 @@ def test_real_write_failure_is_one_line_and_resumable(reference, tmp_path):
     # fork this multithreaded JAX process).
     limited = (
         "import os, resource, sys; "
-        "resource.setrlimit(resource.RLIMIT_FSIZE, (1024, 1024)); "
+        f"resource.setrlimit(resource.RLIMIT_FSIZE, ({limit}, {limit})); "
         "os.execv(sys.executable, [sys.executable, '-m', 'cpgevo.cli', *sys.argv[1:]])"
     )
     done = subprocess.run(
@@ -456,7 +459,7 @@ def test_real_write_failure_is_one_line_and_resumable(reference, tmp_path):
     cut = [
         p
         for p in (cache.iterdir() if cache.is_dir() else [])
-        if p.stat().st_mtime >= started - 1 and p.stat().st_size <= 1024
+        if p.stat().st_mtime >= started - 1 and p.stat().st_size <= limit
     ]
     for p in cut:  # never leave a truncated entry in the shared cache
         p.unlink()
@@ -614,7 +617,7 @@ CONFIG_CASES = {
     ),
     "weights-count": (
         "[fitness_params]\nweights = [0.2, 0.3]\n",
-        "fitness_params.weights must have 5 numbers",
+        "fitness_params.weights must have 6 numbers",
     ),
     "chunk-multiple": ("[run]\nchunk = 7\n", "a positive multiple of run.chunk"),
     "fitness-steps": ("[fitness]\nn_steps = 0\n", "fitness.n_steps"),

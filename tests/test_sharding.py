@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cpgevo import cli, config, evolution, sharding
+from cpgevo import cli, config, runfolder, sharding
 from cpgevo.errors import ConfigError
 
 
@@ -60,15 +60,15 @@ def test_devices_is_validated_and_free_on_resume(tmp_path):
     with pytest.raises(ConfigError, match="run.devices"):
         config.from_dict({"run": {"devices": -1}})
     old = config.preset("quick")
-    record = evolution._config_record("run", old)
+    record = runfolder.config_record("run", old)
     new = config.with_overrides(old, **{"run.devices": 1})
-    evolution._check_resume_config(tmp_path, record, new, allow=())
+    runfolder.check_resume_config(tmp_path, record, new, allow=())
     # a config.json written before run.devices existed resumes too
     del record["config"]["run"]["devices"]
-    evolution._check_resume_config(tmp_path, record, new, allow=())
+    runfolder.check_resume_config(tmp_path, record, new, allow=())
     other = config.with_overrides(old, **{"run.log_every": 7})
     with pytest.raises(ConfigError, match="allow-change"):
-        evolution._check_resume_config(tmp_path, record, other, allow=())
+        runfolder.check_resume_config(tmp_path, record, other, allow=())
 
 
 def test_cli_devices_beyond_the_machine(tmp_path, capsys):

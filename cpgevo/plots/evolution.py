@@ -119,7 +119,7 @@ def plot_tradeoff(
 
     Args:
         names: S run names.
-        terms: float[S, 5] the terms of each run's best genome.
+        terms: float[S, 6] the terms of each run's best genome.
         term_names: the 5 term names.
     """
     plt = _plt()

@@ -1,21 +1,17 @@
-"""experiments/screen_3d.py run tiny: a 2-generation 3-D refinement (the
-screening itself is cpgevo.screen, tests/test_screen.py)."""
+"""cpgevo.refine3d run tiny: a 2-generation 3-D refinement (the screening
+itself is cpgevo.screen, tests/test_screen.py)."""
 
 import json
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
-import screen_3d  # noqa: E402
-
-from cpgevo import genome, screen  # noqa: E402
+from cpgevo import genome, refine3d, screen
 
 FIXTURE = Path(__file__).parent / "fixtures" / "walking_genome.json"
 BATCH = 4
-SECONDS = 0.7  # the Table IV gait falls at 0.58 s (docs/humanoid.md)
+SECONDS = 0.7
 
 pytestmark = pytest.mark.slow  # an MJX compile (~20-40 s cold)
 
@@ -27,7 +23,7 @@ def evaluator():
 
 def test_refine_two_generations(tmp_path, evaluator):
     seeds = np.stack([genome.paper_genome(), genome.load_genes(FIXTURE)])
-    rec = screen_3d.refine(
+    rec = refine3d.refine(
         seeds, tmp_path, generations=2, population=6, children=BATCH,
         seconds=SECONDS, evaluator=evaluator,
     )  # fmt: skip

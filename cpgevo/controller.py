@@ -1,0 +1,71 @@
+"""The gait controller: a genome's network -> oscillator -> leg joint targets.
+
+One 0.01 s control cycle of the paper's pipeline: the Matsuoka oscillator of
+Eqs. (1)-(3) advances one cycle (``oscillator.step_control``) and its outputs
+become the 12 leg joint targets of Eqs. (4)-(6) (``gait.leg_targets``, with
+the joint reading and, given the feet, the crossing rule). ``W`` and ``mu``
+are a genome's decoding (Eq. 7, ``genome.decode``).
+
+The planar walker (``walker2d.walk_start`` / ``walk_step``), the 3-D MJX
+environment's legs (``humanoid.HumanoidEnv.targets``) and the screening's
+servo targets (``screen``) all run this one controller, so the same genes
+give the same targets everywhere. Like ``oscillator``, ``genome`` and
+``gait``, it needs only jax and numpy: the walker and the humanoid both
+import it, never each other.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+
+from cpgevo import gait, genome, oscillator
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Controller:
+    """The oscillator and the joint reading a genome is run with.
+
+    Attributes:
+      osc: the oscillator's constants and integrator (Table II).
+      reading: a ``gait.Reading`` or its name (``gait.READINGS``).
+      feet: the crossing rule's ``gait.FootGeometry``; None applies no rule.
+    """
+
+    osc: oscillator.OscillatorParams = dataclasses.field(
+        default_factory=oscillator.default_params
+    )
+    reading: str | gait.Reading = gait.DEFAULT_READING
+    feet: gait.FootGeometry | None = None
+
+    @staticmethod
+    def decode(genes: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """``genes[53]`` to the network ``W[12, 12]`` and gains ``mu[3]``."""
+        return genome.decode(genes)
+
+    def joint_targets(self, y: jax.Array, mu: jax.Array) -> jax.Array:
+        """Eqs. (4)-(6): outputs ``y[..., 12]`` to targets ``q[..., 12]`` (rad)."""
+        return gait.leg_targets(y, mu, self.reading, self.feet)
+
+    def start(self, mu: jax.Array):
+        """``(osc_state, q0[12])``: the oscillator's documented start state
+        (``oscillator.default_state``) and the start pose it gives."""
+        osc_state = oscillator.default_state()
+        return osc_state, self.joint_targets(oscillator.output(osc_state.x), mu)
+
+    def step(self, W: jax.Array, mu: jax.Array, osc_state):
+        """One 0.01 s control cycle: ``(osc_state, y[12], q[12])``."""
+        osc_state, y = oscillator.step_control(W, self.osc, osc_state)
+        return osc_state, y, self.joint_targets(y, mu)
+
+    def rollout(self, W: jax.Array, mu: jax.Array, n_steps: int) -> jax.Array:
+        """Targets ``q[n_steps, 12]`` after each of ``n_steps`` cycles from
+        the start state (one ``lax.scan``)."""
+
+        def body(s, _):
+            s, _, q = self.step(W, mu, s)
+            return s, q
+
+        osc_state = oscillator.default_state()
+        return jax.lax.scan(body, osc_state, None, length=n_steps)[1]
