@@ -373,7 +373,7 @@ def distance_outside_support(p, support, other, double, half):
                          for s in ((1, 1), (1, -1), (-1, 1), (-1, -1))])  # fmt: skip
     near = (q[None, :] - corners) @ d / safe
     t = jnp.clip(jnp.concatenate([jnp.array([0.0, 1.0]), cross, near]), 0.0, 1.0)
-    hull = jnp.min(_box_distance(q[None, :] - t[:, None] * d[None, :], half))
+    hull = jnp.min(_box_distance(q[None, :] - t[:, None] * d[None, :], half[None, :]))
     return jnp.where(double, hull, _box_distance(q, half))
 
 

@@ -382,3 +382,20 @@ def test_corrupt_member_best_json_points_to_the_sweep(tmp_path):
     assert evolution.resume(s, **kw).status == "finished"
     assert (member / "best.json").read_text() == good
     assert "speed: best" in artifacts.describe(s)
+
+
+def test_progress_fn_sees_every_chunk_and_the_resume(tmp_path):
+    """The driver's hook (brax's progress_fn): after the first population and
+    after every chunk, with the best fitness that metrics.jsonl records."""
+    seen = []
+    run(tiny(), tmp_path / "r", until=20, progress_fn=lambda g, m: seen.append((g, m)))
+    assert [g for g, _ in seen] == [0, 5, 10, 15, 20]
+    rows = {
+        r["generation"]: r
+        for r in runfolder.read_metrics(tmp_path / "r" / "metrics.jsonl")
+    }
+    for g, m in seen:
+        assert m["best_fitness"] == pytest.approx(rows[g]["best"])
+    seen.clear()
+    again(tmp_path / "r", progress_fn=lambda g, m: seen.append((g, m)))
+    assert [g for g, _ in seen] == [20, 25, 30]
