@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cpgevo import cli, config, runfolder, sharding
+from cpgevo import cli, config, fitness, runfolder, sharding
 from cpgevo.errors import ConfigError
 
 
@@ -149,7 +149,10 @@ def test_one_and_four_devices_give_the_same_run(tmp_path):
     """Population 30 and k = 6 children pad to 32 and 8 on 4 devices; a sweep
     of 3 runs pads to 4.
 
-    The sharded evaluation is bit-for-bit (the evaluated initial population).
+    The sharded evaluation is bit-for-bit (the evaluated initial population:
+    genes, fitness and Eq. 13's five terms), except the ZMP term, which may
+    differ by one float32 ulp in a genome (measured: 1 of 30, 7.5e-9 of
+    0.065; the fitness stays bit-equal, docs/scaling.md).
     The generations agree to the last bit or two: XLA:CPU compiles the SSGA's
     replicated ``child + scale * noise`` as a fused multiply-add in the
     1-device program and rounds it apart in the 4-partition one, so a few
@@ -159,7 +162,12 @@ def test_one_and_four_devices_give_the_same_run(tmp_path):
     four = _run_on(4, tmp_path / "four")
     assert (one["devices"], four["devices"]) == (1, 4)
     assert (one["meshes"], four["meshes"]) == ([1, 1], [1, 4])
-    assert one["initial"] == four["initial"]
+    a, b = one["initial"], four["initial"]
+    assert a["genes"] == b["genes"] and a["fitness"] == b["fitness"]
+    ta, tb = np.asarray(a["terms"], np.float32), np.asarray(b["terms"], np.float32)
+    zmp = fitness.TERM_NAMES.index("zmp_outside")
+    np.testing.assert_array_equal(np.delete(ta, zmp, 1), np.delete(tb, zmp, 1))
+    np.testing.assert_array_max_ulp(ta[:, zmp], tb[:, zmp], maxulp=1)
     assert one["run"]["fitness"] == four["run"]["fitness"]
     _assert_close(one["run"], four["run"])
     for name in ("a", "b", "c"):
