@@ -395,7 +395,7 @@ def evaluate(
       params: weights and desired values, shared by the population.
       config: static evaluation settings.
       osc: oscillator params, shared.
-      robot: a ``cpgevo.robot.Robot``; default ``assets/humanoid.xml``.
+      robot: a ``cpgevo.robot.Robot``; default ``cpgevo/assets/humanoid.xml``.
 
     Returns:
       ``FitnessResult(fitness[N], terms[N, 6])``; invalid walks get

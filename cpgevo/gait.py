@@ -20,7 +20,7 @@ and reading ``abstract`` (before 2026-12) swaps the two hip pairs and the two
 hip gains. Either way the legs map into each other under the leg swap
 (1-4 <-> 5-8, 9-10 <-> 11-12), the symmetry of Table I.
 
-Sign conventions (docs/conventions.md, shared with ``assets/humanoid.xml``):
+Sign conventions (docs/conventions.md, shared with ``cpgevo/assets/humanoid.xml``):
 MuJoCo's world frame (x forward, y left, z up); all pitch joints turn about
 ``-y`` (positive = swing forward; the knee bends with negative angles), all
 roll joints about ``+x``, yaw about ``+z``; both legs use the same axes. A

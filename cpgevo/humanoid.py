@@ -56,7 +56,7 @@ class HumanoidConfig:
     """Static settings of the 3-D environment (hashable, JSON-able).
 
     Attributes:
-      model_path: MJCF file, ``None`` for ``assets/humanoid.xml``.
+      model_path: MJCF file, ``None`` for ``cpgevo/assets/humanoid.xml``.
       timestep: physics step in s; ``0.01 / timestep`` must be an integer
         (the number of substeps per 0.01 s control cycle, Table II).
       solver: constraint solver; only ``"cg"`` (module docstring).

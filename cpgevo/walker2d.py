@@ -4,7 +4,7 @@ The walker turns the 12 leg joint angles of ``cpgevo.gait`` into a walking
 pattern. Each control step (0.01 s):
 
 1. forward kinematics of both legs from the trunk (the root body), with the
-   leg chains, link masses and foot size of ``assets/humanoid.xml``
+   leg chains, link masses and foot size of ``cpgevo/assets/humanoid.xml``
    (``cpgevo.robot``): hip roll and ankle roll act in the frontal plane, hip
    pitch, knee and ankle pitch in the sagittal plane, hip yaw is 0;
 2. the support foot stays where it was put down (flat, on ``z = 0``) and the
@@ -139,7 +139,7 @@ def _geometry_cached(robot: Robot) -> Geometry:
 
 
 def geometry(robot: Robot | None = None) -> Geometry:
-    """The walker's geometry from ``robot`` (default: ``assets/humanoid.xml``)."""
+    """The walker's geometry from ``robot`` (default: the package's robot)."""
     return _geometry_cached(load_robot() if robot is None else robot)
 
 

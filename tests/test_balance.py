@@ -290,7 +290,7 @@ def test_cli_balance_tiny(tmp_path, capsys):
 
 
 def test_outputs_move_tilt_their_own_way_on_the_robot_model():
-    """d tilt_k / d O_k > 0 on assets/humanoid.xml (MuJoCo C, standing robot).
+    """d tilt_k / d O_k > 0 on cpgevo/assets/humanoid.xml (MuJoCo C, standing robot).
 
     The sign the learning rule relies on (module docstring): a positive pitch
     output (arms forward) leans the robot forward, a positive roll output
