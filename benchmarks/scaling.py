@@ -89,22 +89,44 @@ def flops_by_xla(n: int = 256, osc=None, config=None) -> dict[str, dict]:
     W, mu = jax.vmap(genome.decode)(genes)
     s0 = jax.vmap(lambda _: oscillator.default_state())(jnp.arange(n))
     y = jax.vmap(lambda s: oscillator.output(s.x))(s0)
-    q = jax.vmap(gait.leg_targets)(y, mu)
+    walk = config.walk
+    feet = walker2d.feet(geom, walk)
+
+    def targets(y, mu):
+        return gait.leg_targets(y, mu, walk.reading, feet)
+
+    q = jax.vmap(targets)(y, mu)
     w0 = jax.vmap(lambda q: walker2d.init(geom, q))(q)
     _, obs = jax.vmap(lambda w, q: walker2d.step(geom, w, q))(w0, q)
+    f0 = jax.vmap(walker2d.com_filter_init)(obs.com)
+    half = geom.foot_half_size[:2]
+
+    def zmp_distance(f, o):
+        f, a = walker2d.com_filter_step(f, o.com, walk.omega)
+        p = walker2d.zmp(f.pos, a)
+        double = o.swing[2] <= walk.double_support_height
+        return walker2d.distance_outside_support(
+            p, o.anchor[:2], o.swing[:2], double, half
+        )
+
+    zmp_out = jax.vmap(zmp_distance)(f0, obs)
     acc0 = jax.vmap(lambda _: fitness._acc_init())(jnp.arange(n))
     stages = {
         "oscillator substep": _cost(
             jax.vmap(lambda W, s: oscillator.integrate_step(W, osc, s)), W, s0
         ),
-        "gait (Eqs. 4-6)": _cost(jax.vmap(gait.leg_targets), y, mu),
+        "gait (Eqs. 4-6), crossing rule": _cost(jax.vmap(targets), y, mu),
         "walker FK + support": _cost(
             jax.vmap(lambda w, q: walker2d.step(geom, w, q)), w0, q
         ),
+        "ZMP (filter, support distance)": _cost(jax.vmap(zmp_distance), f0, obs),
         "fitness sums": _cost(
-            jax.vmap(lambda a, o: fitness.accumulate(a, o, params, True, config)),
+            jax.vmap(
+                lambda a, o, z: fitness.accumulate(a, o, z, params, True, config)
+            ),
             acc0,
             obs,
+            zmp_out,
         ),
     }
     out = {k: {m: v / n for m, v in c.items()} for k, c in stages.items()}
