@@ -98,7 +98,6 @@ def _stage_fn(stage: str, config, params, osc):
     walk = config.walk
     feet = walker2d.feet(geom, walk)
     total = config.warmup_steps + config.n_steps
-    half = geom.foot_half_size[:2]
 
     def one(genes):
         W, mu = genome.decode(genes)
@@ -121,12 +120,7 @@ def _stage_fn(stage: str, config, params, osc):
             if stage == "+ walker":
                 out = obs.trunk.sum() + obs.com.sum() + obs.swing.sum()
                 return (s, w, f, a, sink + out + obs.swing_ankle.sum()), None
-            f, acc = walker2d.com_filter_step(f, obs.com, walk.omega)
-            p = walker2d.zmp(f.pos, acc)
-            double = obs.swing[2] <= walk.double_support_height
-            out = walker2d.distance_outside_support(
-                p, obs.anchor[:2], obs.swing[:2], double, half
-            )
+            f, _, out = walker2d.zmp_step(geom, walk, f, obs)
             if stage == "+ ZMP":
                 return (s, w, f, a, sink + out), None
             scored = t >= config.warmup_steps

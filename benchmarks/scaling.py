@@ -99,15 +99,9 @@ def flops_by_xla(n: int = 256, osc=None, config=None) -> dict[str, dict]:
     w0 = jax.vmap(lambda q: walker2d.init(geom, q))(q)
     _, obs = jax.vmap(lambda w, q: walker2d.step(geom, w, q))(w0, q)
     f0 = jax.vmap(walker2d.com_filter_init)(obs.com)
-    half = geom.foot_half_size[:2]
 
     def zmp_distance(f, o):
-        f, a = walker2d.com_filter_step(f, o.com, walk.omega)
-        p = walker2d.zmp(f.pos, a)
-        double = o.swing[2] <= walk.double_support_height
-        return walker2d.distance_outside_support(
-            p, o.anchor[:2], o.swing[:2], double, half
-        )
+        return walker2d.zmp_step(geom, walk, f, o)[2]
 
     zmp_out = jax.vmap(zmp_distance)(f0, obs)
     acc0 = jax.vmap(lambda _: fitness._acc_init())(jnp.arange(n))

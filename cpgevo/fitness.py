@@ -359,18 +359,12 @@ def score_trajectory(qs, params=None, config=None, robot=None) -> FitnessResult:
         raise ConfigError(f"qs must have shape [{total}, 12], got {qs.shape}")
     geom = walker2d.geometry(robot)
     walk = config.walk
-    half = geom.foot_half_size[:2]
 
     def body(carry, inputs):
         walker, com_filter, acc = carry
         q, t = inputs
         walker, obs = walker2d.step(geom, walker, q)
-        com_filter, a = walker2d.com_filter_step(com_filter, obs.com, walk.omega)
-        p = walker2d.zmp(com_filter.pos, a)
-        double = obs.swing[2] <= walk.double_support_height
-        outside = walker2d.distance_outside_support(
-            p, obs.anchor[:2], obs.swing[:2], double, half
-        )
+        com_filter, _, outside = walker2d.zmp_step(geom, walk, com_filter, obs)
         acc = accumulate(acc, obs, outside, params, t >= config.warmup_steps, config)
         return (walker, com_filter, acc), None
 

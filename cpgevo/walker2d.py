@@ -412,16 +412,24 @@ def walk_start(geom: Geometry, settings: WalkSettings, mu) -> WalkCarry:
     return WalkCarry(osc=osc0, walker=walker0, com_filter=com_filter_init(com0))
 
 
+def zmp_step(geom: Geometry, settings: WalkSettings, com_filter: ComFilter, obs):
+    """The ZMP part of a control step, after the walker's ``obs``: the CoM
+    filter advanced, the ZMP ``p[2]`` and its distance outside the support
+    polygon (m). Returns ``(com_filter, p, outside)``."""
+    com_filter, acc = com_filter_step(com_filter, obs.com, settings.omega)
+    p = zmp(com_filter.pos, acc)
+    double = obs.swing[2] <= settings.double_support_height
+    half = geom.foot_half_size[:2]
+    outside = distance_outside_support(p, obs.anchor[:2], obs.swing[:2], double, half)
+    return com_filter, p, outside
+
+
 def walk_step(geom: Geometry, settings: WalkSettings, osc_params, W, mu, carry):
     """One 0.01 s control step: oscillator -> joint targets (reading, crossing
     rule) -> walker -> ZMP. Returns ``(carry, WalkStep)``."""
     osc_state, y, q = controller(geom, settings, osc_params).step(W, mu, carry.osc)
     walker, obs = step(geom, carry.walker, q)
-    com_filter, acc = com_filter_step(carry.com_filter, obs.com, settings.omega)
-    p = zmp(com_filter.pos, acc)
-    double = obs.swing[2] <= settings.double_support_height
-    half = geom.foot_half_size[:2]
-    outside = distance_outside_support(p, obs.anchor[:2], obs.swing[:2], double, half)
+    com_filter, p, outside = zmp_step(geom, settings, carry.com_filter, obs)
     new = WalkCarry(osc=osc_state, walker=walker, com_filter=com_filter)
     return new, WalkStep(q=q, y=y, obs=obs, zmp=p, zmp_outside=outside)
 
