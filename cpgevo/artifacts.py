@@ -48,7 +48,7 @@ def write_results(
     """best.json, figures and (for a sweep) the summary, from the final state's
     host arrays (``evolution.state_to_tree``, batched for a sweep); ``snaps``
     are the generations of the snapshots (``evolution.snapshot_generations``)."""
-    names = fitness.TERM_NAMES
+    names = members[0].cfg.term_names
     summary = []
     for i, m in enumerate(members):
         one = {k: v[i] for k, v in tree.items()} if sweep else tree

@@ -232,9 +232,7 @@ def analyse_robot(tr: dict, b: int, window_s: float) -> dict:
     }
 
 
-def write_figures(
-    tr: dict, b: int, name: str, out: Path, figure_11: bool
-) -> list[str]:
+def write_figures(tr: dict, b: int, name: str, out: Path, figure_11: bool) -> list[str]:
     """Fig. 10 of robot ``b`` (``fig10_<name>.png``) and, with ``figure_11``,
     its Fig. 11 (Poincare section and cobweb); returns the paths written."""
     from cpgevo.plots import balance as plots

@@ -61,6 +61,7 @@ def _add_simulate(sub):
 
     _add_reading(p)
 
+
 def _cmd_simulate(args):
     import numpy as np
 
@@ -236,15 +237,18 @@ def _add_evolve(sub):
         "evolve",
         help="evolve the interconnection structure (the SSGA of Section III)",
         description="Run the steady-state GA of Eq. (14) on the 2-D walker's fitness "
-        "(Eqs. 8-13). Settings come from the preset, then --config, then the flags. "
+        "(Eqs. 8-13), or with --physics mjx on the 3-D humanoid's (beyond the paper: "
+        "cpgevo.fitness3d). Settings come from the preset, then --config, then the "
+        "flags. "
         "Exit codes: 0 finished, 2 user error, 130 / 143 stopped by SIGINT / "
         "SIGTERM after a checkpoint (continue with `cpgevo resume DIR`).",
-        epilog="examples:\n  cpgevo evolve --preset quick\n"
+        epilog="examples:\n  cpgevo evolve --preset quick --out runs/q\n"
+        "  cpgevo evolve --preset quick3d --init-from runs/q --out runs/q3d\n"
         "  cpgevo evolve --config experiments/evolve_structure.toml --out runs/s1",
     )
     p.add_argument(
         "--preset",
-        choices=("paper", "quick", "fast"),
+        choices=("paper", "quick", "fast", "quick3d"),
         default=None,
         help="starting settings (default: the config file's preset, else quick)",
     )
@@ -264,6 +268,13 @@ def _add_evolve(sub):
     p.add_argument(
         "--children", type=int, help="evolution.children, k (default: preset)"
     )
+    _add_physics(p)
+    p.add_argument(
+        "--init-from",
+        metavar="RUN_DIR",
+        help="seed the population with the best genomes of RUN_DIR's newest "
+        "checkpoint, e.g. a planar run seeding a 3-D one (default: random)",
+    )
     p.add_argument(
         "--print-config",
         action="store_true",
@@ -272,6 +283,15 @@ def _add_evolve(sub):
     _add_devices(p)
     _add_distributed(p)
     _add_progress(p)
+
+
+def _add_physics(p):
+    p.add_argument(
+        "--physics",
+        choices=("planar", "mjx"),
+        help="physics.kind: planar (the paper's walker) or mjx (the 3-D humanoid, "
+        "MuJoCo C on a CPU; [physics] in --config for the rest) (default: preset)",
+    )
 
 
 def _evolve_config(args):
@@ -289,6 +309,7 @@ def _evolve_config(args):
             "evolution.population": args.population,
             "evolution.children": args.children,
             "run.devices": args.devices,
+            "physics.kind": args.physics,
         },
     )
 
@@ -303,7 +324,9 @@ def _cmd_evolve(args):
     out = args.out or os.path.join(
         "runs", f"evolve-{cfg.preset}-seed{cfg.evolution.seed}"
     )
-    result = evolution.evolve(cfg, out, progress=not args.no_progress, log=_log)
+    result = evolution.evolve(
+        cfg, out, progress=not args.no_progress, init_from=args.init_from, log=_log
+    )
     if result.status == "finished" and multihost.is_primary():
         print(artifacts.describe(out))
     return result.exit_code
@@ -378,6 +401,7 @@ def _add_sweep(sub):
     p.add_argument(
         "--out", metavar="DIR", help="sweep folder (default: runs/sweep-<file stem>)"
     )
+    _add_physics(p)
     _add_devices(p)
     _add_distributed(p)
     _add_progress(p)
@@ -387,8 +411,9 @@ def _cmd_sweep(args):
     from cpgevo import artifacts, config, evolution, multihost
 
     sweep = config.load_sweep(args.config)
-    if args.devices is not None:
-        base = config.with_overrides(sweep.base, **{"run.devices": args.devices})
+    flags = {"run.devices": args.devices, "physics.kind": args.physics}
+    if any(v is not None for v in flags.values()):
+        base = config.with_overrides(sweep.base, **flags)
         sweep = dataclasses.replace(sweep, base=base)
     out = args.out or os.path.join("runs", f"sweep-{Path(args.config).stem}")
     result = evolution.run_sweep(sweep, out, progress=not args.no_progress, log=_log)

@@ -14,6 +14,7 @@ TOML layout (every section and key optional; values override the preset)::
     [fitness]                   # cpgevo.fitness.FitnessConfig fields
     [fitness_params]            # cpgevo.fitness.FitnessWeights fields
     [oscillator]                # cpgevo.oscillator.OscillatorParams fields
+    [physics]                   # cpgevo.physics.PhysicsConfig: planar | mjx
     [[sweep.runs]]              # sweeps only: name + fitness_params overrides
 
 Every value is validated before anything is compiled: unknown keys (with the
@@ -36,7 +37,7 @@ from typing import Any
 
 from cpgevo.errors import ConfigError, InputFileError, MissingPathError
 
-PRESETS = ("paper", "quick", "fast")
+PRESETS = ("paper", "quick", "fast", "quick3d")
 N_TERMS = 6  # cpgevo.fitness.TERM_NAMES: Eq. (13)'s five and the ZMP term
 
 
@@ -110,6 +111,14 @@ class RunConfig:
     fitness: Any  # cpgevo.fitness.FitnessConfig
     fitness_params: Any  # cpgevo.fitness.FitnessWeights
     oscillator: Any  # cpgevo.oscillator.OscillatorParams
+    physics: Any = None  # cpgevo.physics.PhysicsConfig (from_dict fills it)
+
+    @property
+    def term_names(self) -> tuple[str, ...]:
+        """The names of the fitness terms (6 planar, 9 with 3-D physics)."""
+        from cpgevo import physics
+
+        return physics.term_names(self.physics)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -147,7 +156,7 @@ FREE_CHANGES = ("run.devices",)
 
 
 def _section_classes() -> dict[str, type]:
-    from cpgevo import fitness, genome, oscillator
+    from cpgevo import fitness, genome, oscillator, physics
 
     return {
         "evolution": EvolutionConfig,
@@ -156,11 +165,12 @@ def _section_classes() -> dict[str, type]:
         "fitness": fitness.FitnessConfig,
         "fitness_params": fitness.FitnessWeights,
         "oscillator": oscillator.OscillatorParams,
+        "physics": physics.PhysicsConfig,
     }
 
 
 def _defaults() -> dict[str, Any]:
-    from cpgevo import fitness, genome, oscillator
+    from cpgevo import fitness, genome, oscillator, physics
 
     return {
         "evolution": EvolutionConfig(),
@@ -169,6 +179,7 @@ def _defaults() -> dict[str, Any]:
         "fitness": fitness.default_config(),
         "fitness_params": fitness.FitnessWeights(),
         "oscillator": oscillator.default_params(),
+        "physics": physics.PhysicsConfig(),
     }
 
 
@@ -199,6 +210,22 @@ def _preset_overrides(name: str) -> dict[str, dict[str, Any]]:
             "evolution": {"population": 5000, "generations": 1000, "children": 32},
             "run": {"checkpoint_every": 250, "chunk": 50, "log_every": 5},
             "fitness_params": stable,
+        }
+    if name == "quick3d":
+        # Beyond the paper: a short 3-D stage (MuJoCo C on a CPU) meant to be
+        # seeded from a quick run (`--init-from`), as `make run` does
+        # (docs/results.md, "Evolution in 3-D").
+        return {
+            "evolution": {
+                "population": 32,
+                "generations": 40,
+                "children": 16,
+                "alpha": 0.1,
+                "beta": 0.1,
+            },  # fmt: skip
+            "run": {"checkpoint_every": 10, "chunk": 5, "log_every": 1},
+            "fitness_params": stable,
+            "physics": {"kind": "mjx", "seconds": 4.0, "starts": 4},
         }
     raise ConfigError(
         f"preset: unknown preset {name!r}{_suggest(name, PRESETS)}; "
@@ -355,6 +382,14 @@ def validate(cfg: RunConfig) -> RunConfig:
     validate_fitness_params(cfg.fitness_params, "fitness_params")
     _validate_oscillator(cfg.oscillator)  # FitnessConfig checks itself when built
     _validate_clearance(cfg.fitness)
+    ph = cfg.physics
+    if ph is not None and ph.three_d:
+        warmup = cfg.fitness.warmup_steps
+        _check(
+            ph.n_steps > warmup,
+            f"physics.seconds ({ph.seconds:g} s) must be longer than the warm-up "
+            f"(fitness.warmup_steps = {warmup}, {warmup * 0.01:g} s)",
+        )
     _check(
         cfg.preset in PRESETS, f"preset must be one of {PRESETS}, got {cfg.preset!r}"
     )

@@ -84,7 +84,8 @@ EXIT_SIGINT = 130
 EXIT_SIGTERM = 143
 
 # evaluate(genes[N, 53], fitness_params, fitness_config, oscillator_params)
-#   -> (fitness[N], terms[N, config.N_TERMS]); cpgevo.fitness.evaluate by default.
+#   -> (fitness[N], terms[N, len(cfg.term_names)]); cpgevo.fitness.evaluate for
+#   planar physics, cpgevo.fitness3d.evaluator for 3-D (default_evaluator).
 Evaluator = Callable[
     [jax.Array, fitness.FitnessParams, fitness.FitnessConfig, OscillatorParams],
     tuple[jax.Array, jax.Array],
@@ -141,7 +142,14 @@ def snapshot_generations(n_generations: int) -> tuple[int, int, int]:
     return (max(1, g // 3), max(1, (2 * g) // 3), g)
 
 
-def default_evaluator() -> Evaluator:
+def default_evaluator(cfg: config.RunConfig | None = None) -> Evaluator:
+    """The run's evaluator: the planar walker's fitness, or with ``[physics]
+    kind = "mjx"`` the 3-D one (``fitness3d.evaluator``: its K starts drawn
+    from the run's seed; a sweep's from its base config's seed)."""
+    if cfg is not None and cfg.physics is not None and cfg.physics.three_d:
+        from cpgevo import fitness3d
+
+        return fitness3d.evaluator(cfg.physics, cfg.evolution.seed)
     return _fitness_evaluator
 
 
@@ -171,19 +179,36 @@ def _ga_config(cfg: config.RunConfig) -> ssga.SSGAConfig:
 
 
 @functools.lru_cache(maxsize=16)
-def _initial_fn(cfg: config.RunConfig, evaluator: Evaluator, batched: bool):
+def _initial_fn(
+    cfg: config.RunConfig, evaluator: Evaluator, batched: bool, seeded: bool = False
+):
+    """``init(key, fparams[, genes0]) -> RunState``, jitted: the population
+    (sampled, or ``genes0[N, 53]`` when ``seeded``) evaluated as generation 0.
+    A 3-D population is evaluated ``children`` genomes at a time (its walks'
+    working set), the planar one in one batch."""
     n, worst = cfg.evolution.population, fitness.WORST_FITNESS
     mesh = sharding.make_mesh(cfg.run.devices)
+    group = cfg.evolution.children if cfg.physics.three_d else n
 
-    def evaluate(genes, fparams):
+    def evaluate_all(genes, fparams):
         return evaluator(genes, fparams, cfg.fitness, cfg.oscillator)
 
     if not batched:  # a sweep splits its runs instead (below)
-        evaluate = sharding.sharded_batch(evaluate, mesh)
+        evaluate_all = sharding.sharded_batch(evaluate_all, mesh)
 
-    def init(key, fparams):
+    def evaluate(genes, fparams):
+        if group >= n:
+            return evaluate_all(genes, fparams)
+        groups = -(-n // group)
+        padded = jnp.concatenate(
+            [genes, jnp.repeat(genes[-1:], groups * group - n, axis=0)]
+        ).reshape(groups, group, -1)
+        fit, terms = jax.lax.map(lambda g: evaluate_all(g, fparams), padded)
+        return fit.reshape(-1)[:n], terms.reshape(groups * group, -1)[:n]
+
+    def init(key, fparams, genes0=None):
         key_pop, key_ga = jax.random.split(key)
-        genes = genome.sample(key_pop, n, cfg.bounds)
+        genes = genes0 if seeded else genome.sample(key_pop, n, cfg.bounds)
         fit, terms = evaluate(genes, fparams)
         fit = jnp.where(jnp.isfinite(fit), fit, worst).astype(jnp.float32)
         ga = ssga.init(key_ga, genes, fit, terms)
@@ -198,6 +223,8 @@ def _initial_fn(cfg: config.RunConfig, evaluator: Evaluator, batched: bool):
     out = sharding.replicated(mesh)
     if batched:
         init = sharding.sharded_batch(jax.vmap(init), mesh, (0, 1))
+    if not seeded:
+        return jax.jit(lambda key, fparams: init(key, fparams), out_shardings=out)
     return jax.jit(init, out_shardings=out)
 
 
@@ -372,6 +399,7 @@ def evolve(
     progress_fn: ProgressFn | None = None,
     until: int | None = None,
     evaluator: Evaluator | None = None,
+    init_from: str | os.PathLike | None = None,
     log: Callable[[str], None] = print,
 ) -> RunResult:
     """Start a run of ``cfg`` in a new run folder.
@@ -385,7 +413,10 @@ def evolve(
         until: stop (checkpointed, resumable) once this generation is reached;
             the run is then reported as ``stopped`` (tests, fault injection).
         evaluator: ``(genes, fparams, fitness_config, osc) -> (fitness, terms)``;
-            default ``cpgevo.fitness.evaluate``.
+            default ``default_evaluator(cfg)``.
+        init_from: a run folder whose newest checkpoint's population (best
+            first) seeds this run's (``runfolder.seed_population``), e.g. a
+            planar run seeding a 3-D one; recorded in ``config.json``.
         log: where one-line messages go.
     """
     run_dir = Path(run_dir)
@@ -393,10 +424,17 @@ def evolve(
     sharding.resolve_devices(cfg.run.devices)  # a ConfigError before any file
     multihost.on_primary(check_memory, cfg)
     multihost.check_same("configs", config.to_dict(cfg))
+    seed_genes, seed_record = None, None
+    if init_from is not None:
+        seed_genes, seed_record = runfolder.seed_population(
+            Path(init_from), cfg.evolution.population, cfg.bounds, cfg.evolution.seed
+        )
+        multihost.check_same("seed populations", seed_record)
 
     def setup():
         runfolder.prepare_new(run_dir)  # again: another process may have started it
-        record = runfolder.config_record("run", cfg)
+        extra = None if seed_record is None else {"init_from": seed_record}
+        record = runfolder.config_record("run", cfg, extra)
         runfolder.write_json(run_dir / CONFIG_FILE, record)
 
     multihost.on_primary(runfolder.prepare_new, run_dir)
@@ -413,6 +451,7 @@ def evolve(
             until=until,
             evaluator=evaluator,
             log=log,
+            seed_genes=seed_genes,
         )
 
 
@@ -585,6 +624,16 @@ def resume(
             members = runfolder.sweep_members(run_dir, sweep, write=False)
         else:
             members = [Member(None, run_dir, new)]
+        seed_genes = None
+        if restored is None and sweep is None:  # killed before generation 0
+            src = runfolder.read_record(run_dir).get("init_from")
+            if src:  # seeded again, from the same source
+                seed_genes, _ = runfolder.seed_population(
+                    Path(src["path"]),
+                    new.evolution.population,
+                    new.bounds,
+                    new.evolution.seed,
+                )
         return _drive(
             run_dir,
             new,
@@ -596,6 +645,7 @@ def resume(
             until=until,
             evaluator=evaluator,
             log=log,
+            seed_genes=seed_genes,
         )
 
 
@@ -631,6 +681,7 @@ def _drive(
     until: int | None,
     evaluator: Evaluator | None,
     log: Callable[[str], None],
+    seed_genes: np.ndarray | None = None,
 ) -> RunResult:
     if not multihost.is_primary():  # process 0 reports for all
         progress, progress_fn, log = False, None, _quiet
@@ -647,8 +698,9 @@ def _drive(
             progress=progress,
             progress_fn=progress_fn,
             until=until,
-            evaluator=evaluator or default_evaluator(),
+            evaluator=evaluator or default_evaluator(cfg),
             log=log,
+            seed_genes=seed_genes,
         )
 
 
@@ -669,12 +721,13 @@ def _loop(
     until,
     evaluator,
     log,
+    seed_genes=None,
 ) -> RunResult:
     """The initial population (or the restored state), then chunks until the
     end, ``until`` or a signal; the run folder's files (process 0) and the
     reports (progress bar, ``progress_fn``) after each."""
     batched = sweep is not None
-    names = fitness.TERM_NAMES
+    names = cfg.term_names
     total = cfg.evolution.generations
     keep = cfg.run.keep_checkpoints
 
@@ -712,8 +765,11 @@ def _loop(
             + (f" x {len(members)} runs" if batched else "")
         )
         init_mesh = sharding.make_mesh(cfg.run.devices)
-        rs = _initial_fn(cfg, evaluator, batched)(
-            *sharding.put_on((keys, fparams), init_mesh)
+        args = (keys, fparams)
+        if seed_genes is not None:
+            args += (jnp.asarray(seed_genes, jnp.float32),)
+        rs = _initial_fn(cfg, evaluator, batched, seed_genes is not None)(
+            *sharding.put_on(args, init_mesh)
         )
         gen, tree = 0, state_to_tree(rs)
         multihost.on_primary(initial_files, tree)

@@ -55,12 +55,25 @@ def available_memory() -> int | None:
     return avail
 
 
+# A 3-D walk's bytes per control step: observations and targets (float32),
+# and MuJoCo C's controls, states and sensors (float64, two physics steps).
+WALK3D_BYTES_PER_STEP = 1400
+
+
 def _memory_need(cfg: config.RunConfig, n_runs: int, n: int) -> int:
     """Estimated peak bytes of a run (or sweep of ``n_runs``) of population n:
     the larger of the initial evaluation and a chunk."""
-    state = (genome.N_GENES + 1 + config.N_TERMS) * 4  # genes, fitness, terms
-    initial = n * (EVAL_BYTES_PER_GENOME + 2 * state)
-    chunk = STATE_COPIES * n * state + cfg.evolution.children * EVAL_BYTES_PER_GENOME
+    state = (genome.N_GENES + 1 + len(cfg.term_names)) * 4  # genes, fitness, terms
+    k = cfg.evolution.children
+    if cfg.physics is not None and cfg.physics.three_d:
+        # K walks of T steps per genome; the initial population is evaluated
+        # k genomes at a time (evolution._initial_fn).
+        per = cfg.physics.starts * cfg.physics.n_steps * WALK3D_BYTES_PER_STEP
+        initial = min(n, k) * per + 2 * n * state
+    else:
+        per = EVAL_BYTES_PER_GENOME
+        initial = n * (per + 2 * state)
+    chunk = STATE_COPIES * n * state + k * per
     return n_runs * max(initial, chunk) + RESERVE_BYTES
 
 

@@ -300,7 +300,7 @@ def primary_lock(run_dir: Path, setup: Callable[[], Any]):
 def state_spec(cfg: config.RunConfig, n_runs: int | None) -> dict[str, list]:
     """Expected checkpoint shapes, so a run folder of another layout is refused."""
     lead = [] if n_runs is None else [n_runs]
-    n, g, t = cfg.evolution.population, genome.N_GENES, config.N_TERMS
+    n, g, t = cfg.evolution.population, genome.N_GENES, len(cfg.term_names)
     key_shape = list(jax.random.key_data(jax.random.key(0)).shape)
     return {
         "fitness": [lead + [n], "<f4"],
@@ -345,3 +345,66 @@ def check_resume_config(
     for field, _, _ in changes:
         if field not in config.RESUMABLE_CHANGES:
             raise ConfigError(f"{field} cannot change on resume")
+
+
+# --- seeding a run from another -------------------------------------------------
+
+
+def seed_population(
+    src: Path, n: int, bounds, seed: int
+) -> tuple[np.ndarray, dict[str, Any]]:
+    """The ``n`` best genomes of run folder ``src``'s newest good checkpoint
+    (``--init-from``), best first, and what ``config.json`` records of them.
+
+    A source with fewer than ``n`` genomes gives all of them; the rest are
+    drawn uniformly within ``bounds`` (``genome.sample`` with a key from
+    ``seed``). The source must be a single run (a sweep's runs share one
+    stacked checkpoint: seed from one run) with genomes of this cpgevo's
+    length. Raises ``MissingPathError`` / ``ConfigError`` (one line) before
+    anything is written.
+    """
+    if not src.is_dir():
+        raise MissingPathError(f"--init-from: run folder not found: {src}")
+    if not (src / CONFIG_FILE).is_file():
+        raise ConfigError(f"--init-from: {src} is not a run folder (no {CONFIG_FILE})")
+    try:
+        record = read_record(src)
+    except CheckpointError as err:
+        raise ConfigError(f"--init-from: {err}") from None
+    if record["kind"] != "run":
+        raise ConfigError(
+            f"--init-from: {src} is a {record['kind']!r} folder; seed from a single "
+            "run (`cpgevo evolve`)"
+        )
+    ckpt = src / CHECKPOINTS
+    if not checkpoint.list_steps(ckpt):
+        raise ConfigError(f"--init-from: {src} has no checkpoint to seed from")
+    try:
+        gen, tree, _, _ = checkpoint.restore(ckpt)
+    except CheckpointError as err:
+        raise ConfigError(f"--init-from: {err}") from None
+    genes = np.asarray(tree.get("genes"), np.float32)
+    fit = np.asarray(tree.get("fitness"), np.float32)
+    if (
+        genes.ndim != 2
+        or genes.shape[1] != genome.N_GENES
+        or fit.shape != (genes.shape[0],)
+    ):
+        raise ConfigError(
+            f"--init-from: {src}'s genomes have shape {list(genes.shape)}; this "
+            f"run's have {genome.N_GENES} genes"
+        )
+    order = np.argsort(fit, kind="stable")
+    take = min(n, len(genes))
+    out = genes[order[:take]]
+    if take < n:
+        fill = genome.sample(jax.random.key(seed), n - take, bounds)
+        out = np.concatenate([out, np.asarray(fill, np.float32)])
+    record_out = {
+        "path": str(src.resolve()),
+        "generation": int(gen),
+        "taken": int(take),
+        "sampled": int(n - take),
+        "source_best_fitness": float(fit[order[0]]),
+    }
+    return out, record_out

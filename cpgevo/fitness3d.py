@@ -1,0 +1,437 @@
+"""The 3-D fitness: a genome's walk on the humanoid, from K perturbed starts.
+
+**Beyond the paper** (its GA evolves on the planar walker only; the ``paper``
+preset keeps ``[physics] kind = "planar"``). With ``kind = "mjx"`` the run's
+evaluator is :func:`evaluator`, the same signature as ``fitness.evaluate``
+(genes -> fitness, terms), so the SSGA, the driver, checkpoints, resume,
+sweeps and sharding are unchanged.
+
+One evaluation of N genomes::
+
+    genes[N, 53] -> servo targets [N, T, 12]        (JAX: cpgevo.controller)
+    x K starts (start 0 nominal, the others perturbed) -> [N*K] robots
+    physics, arms at 0                               (MuJoCo C or MJX-JAX)
+        -> per control step: trunk, CoM, both soles, uprightness  [N*K, T, 14]
+    score each walk (JAX), aggregate over the K starts -> fitness[N], terms[N, 9]
+
+Physics (``impl``): ``"c"`` is MuJoCo C (float64, ``mujoco.rollout`` on a
+thread pool) called from inside the jitted program with ``jax.pure_callback``:
+the oscillator and the fitness stay in JAX, the rollout is one host call per
+evaluation (the oscillator is open-loop: its targets do not depend on the
+body). ``"jax"`` is MJX (float32) in the same program, vmapped. ``"auto"``
+picks C on a CPU backend (about 6x faster there, docs/benchmarks.md) and MJX
+on an accelerator. Both use ``humanoid.HumanoidConfig``'s model and options,
+so a gait scored here is what ``humanoid.HumanoidEnv`` and
+``screen.c_walk`` run.
+
+A walk ends at its first fall (the env's tilt and height tests): nothing after
+it is scored. Per walk::
+
+    f = Eq. (13)'s terms and the ZMP term, measured in 3-D, over the scored
+        steps before the fall (``fitness.combine`` with the run's weights)
+      + fall_weight * (1 - t_fall / S)                (0 for a walk that stays up)
+      + progress_weight * (1 - clip(x_fwd / (d_v S), -1, 1))
+
+``t_fall`` is the time of the first fall (``S`` if none), ``x_fwd`` the
+trunk's forward progress up to it. Survival dominates (weight 1 against terms
+of a few hundredths), then walking forward at d_v, then the paper's gait
+quality. The genome's fitness is the mean over the K starts (``aggregate =
+"worst"`` takes the maximum).
+
+The K starts are drawn once per run from its seed (common random numbers): a
+genome keeps its fitness, so the steady-state GA's elitism is not fooled by a
+lucky draw that would otherwise stay in the population forever, and a resumed
+run is the same run. Robustness to starts not seen in evolution is checked
+separately (``refine3d.robustness``, docs/results.md).
+
+3-D measurements (docs/decisions.md, "The 3-D fitness"): support is the lower
+sole, switching when it rises ``SUPPORT_SWITCH_HEIGHT`` above the other; a
+step's length is the forward distance between successive supports; its
+height the swing sole's highest point while the trunk is behind it (Eq. 10);
+CoM offsets from the support sole's centre (both planes); the ZMP is the
+walker's cart-table ZMP of the measured CoM against axis-aligned soles.
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+import threading
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from mujoco import rollout as mj_rollout
+
+from cpgevo import fitness, genome, humanoid, walker2d
+from cpgevo.controller import Controller
+from cpgevo.errors import ConfigError
+from cpgevo.oscillator import CONTROL_PERIOD_S
+from cpgevo.physics import TERM_NAMES, PhysicsConfig
+
+DT = CONTROL_PERIOD_S
+SUPPORT_SWITCH_HEIGHT = 0.003  # m: support passes when its sole rises this much
+_START_STREAM = 0x3D57A27  # folded into the run's seed for the K starts
+
+# Observation layout per control step (both physics).
+OBS = ("x", "y", "z", "vx", "upright", "com_x", "com_y", "com_z",
+       "lx", "ly", "lz", "rx", "ry", "rz")  # fmt: skip
+N_OBS = len(OBS)
+
+
+def resolve_impl(impl: str) -> str:
+    """``"auto"`` -> ``"c"`` on a CPU backend, ``"jax"`` otherwise."""
+    if impl == "auto":
+        return "c" if jax.default_backend() == "cpu" else "jax"
+    return impl
+
+
+def env_config(fitness_config: fitness.FitnessConfig) -> humanoid.HumanoidConfig:
+    """The humanoid settings of a 3-D evaluation: the project's physics options
+    (``humanoid.default_config``), the run's joint reading and crossing rule,
+    no reset (a walk ends at its first fall)."""
+    return humanoid.default_config().replace(
+        reading=fitness_config.reading,
+        foot_clearance=fitness_config.foot_clearance,
+        reset_on_fall=False,
+    )
+
+
+@functools.lru_cache(maxsize=8)
+def _env(cfg: humanoid.HumanoidConfig) -> humanoid.HumanoidEnv:
+    return humanoid.HumanoidEnv(cfg)
+
+
+# -- starts -----------------------------------------------------------------------
+
+
+def starts(physics: PhysicsConfig, seed: int, robot) -> tuple[np.ndarray, np.ndarray]:
+    """The K start states of a run: ``qpos[K, nq]`` and ``qvel[K, nv]``.
+
+    Start 0 is the ``stand`` keyframe at rest; starts 1..K-1 add
+    ``joint_noise`` rad of Gaussian noise to every leg and arm joint and
+    ``push`` m/s to the trunk's horizontal velocity, drawn from the run's
+    ``seed`` (the same K starts for every evaluation of the run).
+    """
+    joints = np.concatenate([robot.leg_qpos_adr, robot.arm_qpos_adr])
+    rng = np.random.default_rng([_START_STREAM, seed])
+    k = physics.starts
+    noise = rng.standard_normal((k, len(joints)))
+    push = rng.standard_normal((k, 2))
+    noise[0], push[0] = 0.0, 0.0
+    qpos = np.tile(robot.stand_qpos, (k, 1))
+    qpos[:, joints] += physics.joint_noise * noise
+    qvel = np.zeros((k, robot.mj_model.nv))
+    qvel[:, :2] = physics.push * push
+    return qpos, qvel
+
+
+# -- MuJoCo C from inside jit ----------------------------------------------------------
+
+
+def c_model(env: humanoid.HumanoidEnv) -> mujoco.MjModel:
+    """The env's physics model (``make_mj_model``) with three sensors added
+    for the fitness: the two foot boxes' positions and the trunk subtree's
+    CoM. Sensors do not change the physics."""
+    r = env.robot
+    spec = mujoco.MjSpec.from_file(str(r.path))
+    m0 = r.mj_model
+    for gid in r.foot_geoms:
+        s = spec.add_sensor()
+        s.type = mujoco.mjtSensor.mjSENS_FRAMEPOS
+        s.objtype = mujoco.mjtObj.mjOBJ_GEOM
+        s.objname = mujoco.mj_id2name(m0, mujoco.mjtObj.mjOBJ_GEOM, int(gid))
+    s = spec.add_sensor()
+    s.type = mujoco.mjtSensor.mjSENS_SUBTREECOM
+    s.objtype = mujoco.mjtObj.mjOBJ_BODY
+    s.objname = mujoco.mj_id2name(m0, mujoco.mjtObj.mjOBJ_BODY, int(r.root_body))
+    m = spec.compile()
+    ref = env.mj_model
+    for name in ("timestep", "solver", "iterations", "ls_iterations", "jacobian",
+                 "integrator"):  # fmt: skip
+        setattr(m.opt, name, getattr(ref.opt, name))
+    return m
+
+
+def n_threads() -> int:
+    """Threads for MuJoCo C rollouts: the CPUs this process may use."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not on Linux
+        return max(1, os.cpu_count() or 1)
+
+
+class CPhysics:
+    """Batched MuJoCo C walks (float64) for a host callback.
+
+    ``run(qpos0[B, nq], qvel0[B, nv], targets[B, T, 12]) -> obs[B, T, 14]``
+    (float32, :data:`OBS` after each 0.01 s control cycle): arms at 0, the
+    leg servo targets held for the cycle's ``n_substeps`` physics steps, one
+    ``mujoco.rollout`` over the batch on a pool of :func:`n_threads` threads.
+    Each row is computed independently: a batch's split over devices or
+    threads does not change a number.
+    """
+
+    def __init__(self, env: humanoid.HumanoidEnv, threads: int | None = None):
+        self.env = env
+        self.model = c_model(env)
+        self.threads = n_threads() if threads is None else threads
+        self._datas = [mujoco.MjData(self.model) for _ in range(self.threads)]
+        self._pool = None
+        self._lock = threading.Lock()
+        r, m = env.robot, self.model
+        self._spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+        self._nstate = mujoco.mj_stateSize(m, self._spec)
+        base = mujoco.MjData(m)
+        mujoco.mj_resetData(m, base)
+        self._base = base
+        sd = r.mj_model.nsensordata  # the added sensors come after the robot's
+        self._foot_adr = np.array([sd, sd + 3])
+        self._com_adr = sd + 6
+        self._quat_adr = r.quat_adr
+
+    def initial_state(self, qpos: np.ndarray, qvel: np.ndarray) -> np.ndarray:
+        m, d = self.model, self._base
+        out = np.empty((len(qpos), self._nstate))
+        for i in range(len(qpos)):
+            mujoco.mj_resetData(m, d)
+            d.qpos[:] = qpos[i]
+            d.qvel[:] = qvel[i]
+            mujoco.mj_getState(m, d, out[i], self._spec)
+        return out
+
+    def run(self, qpos0, qvel0, targets) -> np.ndarray:
+        qpos0, qvel0 = np.asarray(qpos0, np.float64), np.asarray(qvel0, np.float64)
+        targets = np.asarray(targets, np.float64)
+        b, t = targets.shape[:2]
+        if b == 0:
+            return np.zeros((0, t, N_OBS), np.float32)
+        r, n_sub = self.env.robot, self.env.config.n_substeps
+        ctrl = np.zeros((b, t, self.model.nu))
+        ctrl[:, :, r.leg_actuator] = targets
+        ctrl = np.repeat(ctrl, n_sub, axis=1)
+        state0 = self.initial_state(qpos0, qvel0)
+        with self._lock:  # one rollout at a time on the pool
+            if self._pool is None:
+                self._pool = mj_rollout.Rollout(nthread=self.threads)
+            state, sens = self._pool.rollout(
+                self.model, self._datas, state0, ctrl, skip_checks=False
+            )
+        state, sens = state[:, n_sub - 1 :: n_sub], sens[:, n_sub - 1 :: n_sub]
+        nq = self.model.nq
+        qpos = state[..., 1 : 1 + nq]  # the state starts with the time
+        qvel = state[..., 1 + nq : 1 + nq + self.model.nv]
+        q = sens[..., self._quat_adr : self._quat_adr + 4]
+        upright = 1.0 - 2.0 * (q[..., 1] ** 2 + q[..., 2] ** 2)
+        fa, ca = self._foot_adr, self._com_adr
+        obs = np.concatenate(
+            [
+                qpos[..., :3],
+                qvel[..., :1],
+                upright[..., None],
+                sens[..., ca : ca + 3],
+                sens[..., fa[0] : fa[0] + 3],
+                sens[..., fa[1] : fa[1] + 3],
+            ],
+            axis=-1,
+        )
+        return obs.astype(np.float32)
+
+    def __call__(self, qpos0, qvel0, targets):
+        """The host callback: any leading batch dims (a sweep's vmap)."""
+        lead = targets.shape[:-2]
+        t = targets.shape[-2]
+        out = self.run(
+            np.reshape(qpos0, (-1, qpos0.shape[-1])),
+            np.reshape(qvel0, (-1, qvel0.shape[-1])),
+            np.reshape(targets, (-1, t, targets.shape[-1])),
+        )
+        return out.reshape(lead + (t, N_OBS))
+
+
+@functools.lru_cache(maxsize=8)
+def c_physics(cfg: humanoid.HumanoidConfig) -> CPhysics:
+    return CPhysics(_env(cfg))
+
+
+def _c_observe(cphys: CPhysics, qpos0, qvel0, targets):
+    shape = jax.ShapeDtypeStruct(targets.shape[:-1] + (N_OBS,), jnp.float32)
+    return jax.pure_callback(
+        cphys, shape, qpos0, qvel0, targets, vmap_method="broadcast_all"
+    )
+
+
+# -- MJX --------------------------------------------------------------------------
+
+
+def _mjx_observe_one(env: humanoid.HumanoidEnv, qpos0, qvel0, targets):
+    r = env.robot
+    data = env._stand_data.replace(
+        qpos=qpos0.astype(jnp.float32), qvel=qvel0.astype(jnp.float32)
+    )
+    leg_act = jnp.asarray(r.leg_actuator)
+    feet = jnp.asarray(r.foot_geoms)
+
+    def body(d, q_leg):
+        ctrl = jnp.zeros(env.mj_model.nu, jnp.float32).at[leg_act].set(q_leg)
+        d = env.physics(d, ctrl)
+        quat = d.sensordata[r.quat_adr : r.quat_adr + 4]
+        upright = 1.0 - 2.0 * (quat[1] ** 2 + quat[2] ** 2)
+        obs = jnp.concatenate(
+            [
+                d.qpos[:3],
+                d.qvel[:1],
+                upright[None],
+                d.subtree_com[r.root_body],
+                d.geom_xpos[feet[0]],
+                d.geom_xpos[feet[1]],
+            ]
+        )
+        return d, obs
+
+    return jax.lax.scan(body, data, targets)[1]
+
+
+def _mjx_observe(env, qpos0, qvel0, targets):
+    return jax.vmap(functools.partial(_mjx_observe_one, env))(qpos0, qvel0, targets)
+
+
+# -- scoring --------------------------------------------------------------------------
+
+
+def score_walk(obs, params: fitness.FitnessParams, fconfig, physics: PhysicsConfig,
+               env_cfg: humanoid.HumanoidConfig, robot):  # fmt: skip
+    """One walk's fitness and terms ``[9]`` from its observations
+    ``obs[T, 14]`` (module docstring)."""
+    n = obs.shape[0]
+    half = jnp.asarray(robot.foot_half_size, jnp.float32)
+    sole_drop = jnp.array([0.0, 0.0, half[2]], jnp.float32)
+    cos_tilt = np.float32(np.cos(env_cfg.fall_tilt))
+    finite = jnp.all(jnp.isfinite(obs), axis=-1)
+    fell = (obs[:, 4] < cos_tilt) | (obs[:, 2] < env_cfg.fall_height) | ~finite
+    first = jnp.where(jnp.any(fell), jnp.argmax(fell), n)  # index of the fall
+    t_fall = jnp.minimum(first + 1, n).astype(jnp.float32) * DT
+    t_fall = jnp.where(first < n, t_fall, n * DT)
+    obs = jnp.where(finite[:, None], obs, 0.0)
+    x0 = obs[0, 0] - obs[0, 3] * DT  # the start (before the first cycle)
+    end = jnp.minimum(first, n - 1)
+    forward = obs[end, 0] - x0
+    omega = fconfig.walk.omega  # the walker's CoM filter
+    ds_height = fconfig.double_support_height
+
+    def soles(o):
+        return o[8:11] - sole_drop, o[11:14] - sole_drop
+
+    left0, right0 = soles(obs[0])
+    support0 = jnp.where(right0[2] < left0[2], 1, 0)
+    anchor0 = jnp.where(support0 == 1, right0, left0)
+
+    def body(carry, inp):
+        support, anchor, com_f, acc = carry
+        o, t = inp
+        left, right = soles(o)
+        sup_pos = jnp.where(support == 1, right, left)
+        oth_pos = jnp.where(support == 1, left, right)
+        switched = sup_pos[2] - oth_pos[2] > SUPPORT_SWITCH_HEIGHT
+        support = jnp.where(switched, 1 - support, support)
+        new_anchor = jnp.where(switched, oth_pos, sup_pos)
+        swing = jnp.where(switched, sup_pos, oth_pos)
+        step_length = jnp.where(switched, new_anchor[0] - anchor[0], 0.0)
+        com = o[5:8]
+        wobs = walker2d.WalkerObs(
+            trunk=o[0:3], com=com, support=support, anchor=new_anchor, swing=swing,
+            swing_ankle=swing, speed=o[3], switched=switched,
+            step_length=step_length, penetration=jnp.zeros((), jnp.float32),
+        )  # fmt: skip
+        com_f, cacc = walker2d.com_filter_step(com_f, com, omega)
+        p = walker2d.zmp(com_f.pos, cacc)
+        double = swing[2] <= ds_height
+        outside = walker2d.distance_outside_support(
+            p, new_anchor[:2], swing[:2], double, half[:2]
+        )
+        scored = (t < first) & (t >= fconfig.warmup_steps)
+        acc = fitness.accumulate(acc, wobs, outside, params, scored, fconfig)
+        return (support, new_anchor, com_f, acc), scored
+
+    carry0 = (support0, anchor0, walker2d.com_filter_init(obs[0, 5:8]),
+              fitness._acc_init())  # fmt: skip
+    (_, _, _, acc), scored = jax.lax.scan(body, carry0, (obs, jnp.arange(n)))
+    n_scored = jnp.sum(scored).astype(jnp.float32)
+    terms6 = fitness.terms_from(acc, params, jnp.maximum(n_scored, 1.0))
+    # No scored step (a fall within the warm-up): the terms of not walking.
+    none = jnp.stack([params.desired_speed, params.desired_step_length,
+                      0.0, 0.0, 0.0, 0.0]).astype(jnp.float32)  # fmt: skip
+    terms6 = jnp.where(n_scored > 0, terms6, none)
+    horizon = jnp.float32(n * DT)
+    progress = jnp.clip(forward / (params.desired_speed * horizon), -1.0, 1.0)
+    f = (
+        fitness.combine(terms6, params.weights)
+        + physics.fall_weight * (1.0 - t_fall / horizon)
+        + physics.progress_weight * (1.0 - progress)
+    )
+    extra = jnp.stack([t_fall, forward / horizon, (first >= n).astype(jnp.float32)])
+    return f, jnp.concatenate([terms6, extra])
+
+
+# -- the evaluator -----------------------------------------------------------------
+
+
+@functools.lru_cache(maxsize=32)
+def evaluator(physics: PhysicsConfig, seed: int):
+    """The 3-D evaluator of a run: ``(genes[N, 53], fparams, fitness_config,
+    osc) -> (fitness[N], terms[N, 9])``, jit- and vmap-able, the same object
+    for the same arguments (so the driver's compiled chunks are reused)."""
+    if not physics.three_d:
+        raise ConfigError("fitness3d.evaluator needs physics.kind = 'mjx'")
+
+    impl = resolve_impl(physics.impl)
+
+    def evaluate(genes, fparams, fconfig, osc):
+        env_cfg = env_config(fconfig)
+        with jax.ensure_compile_time_eval():  # built once, outside any trace
+            env = _env(env_cfg)
+            cphys = c_physics(env_cfg) if impl == "c" else None
+        robot = env.robot
+        qpos_k, qvel_k = starts(physics, seed, robot)
+        n, k, t = genes.shape[0], physics.starts, physics.n_steps
+        finite_genes = jnp.all(jnp.isfinite(genes), axis=-1)
+        genes = jnp.where(finite_genes[:, None], genes, 0.0)
+        legs = Controller(osc=osc, reading=fconfig.reading, feet=env.feet)
+        targets = jax.vmap(lambda g: legs.rollout(*genome.decode(g), t))(genes)
+        targets = jnp.repeat(targets, k, axis=0)  # [N*K, T, 12], genome-major
+        qpos0 = jnp.tile(jnp.asarray(qpos_k, jnp.float32), (n, 1))
+        qvel0 = jnp.tile(jnp.asarray(qvel_k, jnp.float32), (n, 1))
+        if impl == "c":
+            obs = _c_observe(cphys, qpos0, qvel0, targets)
+        else:
+            obs = _mjx_observe(env, qpos0, qvel0, targets)
+        f, terms = jax.vmap(
+            lambda o: score_walk(o, fparams, fconfig, physics, env_cfg, robot)
+        )(obs)
+        f, terms = f.reshape(n, k), terms.reshape(n, k, -1)
+        fit = jnp.mean(f, axis=1) if physics.aggregate == "mean" else jnp.max(f, 1)
+        terms = jnp.mean(terms, axis=1)
+        valid = finite_genes & jnp.isfinite(fit) & jnp.all(jnp.isfinite(terms), -1)
+        fit = jnp.where(valid, fit, fitness.WORST_FITNESS)
+        return fit.astype(jnp.float32), jnp.where(valid[:, None], terms, 0.0)
+
+    return evaluate
+
+
+def walk_metrics(genes, physics: PhysicsConfig, fconfig=None, params=None,
+                 seed: int = 0, osc=None) -> dict:  # fmt: skip
+    """Host-side convenience: the evaluator on ``genes[N, 53]`` (jitted),
+    returning ``{"fitness": [N], name: [N] for each term}``."""
+    from cpgevo import oscillator
+
+    fconfig = fitness.default_config() if fconfig is None else fconfig
+    params = fitness.default_params() if params is None else params
+    osc = oscillator.default_params() if osc is None else osc
+    ev = evaluator(physics, seed)
+    fit, terms = jax.jit(lambda g: ev(g, params, fconfig, osc))(
+        jnp.asarray(np.atleast_2d(genes), jnp.float32)
+    )
+    out = {"fitness": np.asarray(fit)}
+    out.update({n: np.asarray(terms[:, i]) for i, n in enumerate(TERM_NAMES)})
+    return out

@@ -1,0 +1,99 @@
+"""A run's ``[physics]`` section: the planar walker (the paper) or the 3-D
+humanoid (``cpgevo.fitness3d``, beyond the paper).
+
+Kept apart from ``fitness3d`` so that reading a config does not load MuJoCo
+or MJX. The 3-D fitness has the planar fitness's six terms, measured on the
+3-D body, and three more (:data:`EXTRA_TERMS`): the mean time to the first
+fall (s), the mean forward speed up to it (m/s) and the fraction of the K
+starts that stay up for the whole horizon.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from cpgevo import fitness
+from cpgevo.errors import ConfigError
+from cpgevo.oscillator import CONTROL_PERIOD_S
+
+DT = CONTROL_PERIOD_S
+KINDS = ("planar", "mjx")
+IMPLS = ("auto", "c", "jax")
+AGGREGATES = ("mean", "worst")
+EXTRA_TERMS = ("survival_s", "forward_speed", "upright_fraction")
+TERM_NAMES = fitness.TERM_NAMES + EXTRA_TERMS
+N_TERMS = len(TERM_NAMES)
+
+
+@dataclasses.dataclass(frozen=True)
+class PhysicsConfig:
+    """A run's ``[physics]`` section (frozen, hashable, JSON-able).
+
+    Attributes:
+        kind: ``"planar"`` (the paper: the kinematic walker of ``fitness``)
+            or ``"mjx"`` (the 3-D humanoid, this module).
+        impl: 3-D physics: ``"c"`` (MuJoCo C, float64, via a host call),
+            ``"jax"`` (MJX, float32) or ``"auto"`` (C on CPU, MJX otherwise).
+        seconds: horizon S of a 3-D walk (a positive multiple of 0.01 s,
+            longer than ``fitness.warmup_steps``).
+        starts: K, starts per genome (start 0 is the standing start, the
+            others perturbed).
+        joint_noise: standard deviation (rad) of the Gaussian noise on every
+            joint angle of a perturbed start.
+        push: standard deviation (m/s) of the trunk's horizontal velocity at
+            a perturbed start (a push), 0 for none.
+        aggregate: the genome's fitness over its K starts, ``"mean"`` or
+            ``"worst"``.
+        fall_weight, progress_weight: weights of the survival and the forward
+            progress terms (module docstring).
+    """
+
+    kind: str = "planar"
+    impl: str = "auto"
+    seconds: float = 4.0
+    starts: int = 4
+    joint_noise: float = 0.02
+    push: float = 0.0
+    aggregate: str = "mean"
+    fall_weight: float = 1.0
+    progress_weight: float = 0.2
+
+    def __post_init__(self):
+        for name, valid in (("kind", KINDS), ("impl", IMPLS),
+                            ("aggregate", AGGREGATES)):  # fmt: skip
+            value = getattr(self, name)
+            if value not in valid:
+                raise ConfigError(
+                    f"physics.{name} must be one of {', '.join(valid)}, got {value!r}"
+                )
+        if not isinstance(self.starts, int) or isinstance(self.starts, bool):
+            raise ConfigError(f"physics.starts must be an integer, got {self.starts!r}")
+        if self.starts < 1:
+            raise ConfigError(f"physics.starts must be at least 1, got {self.starts}")
+        steps = self.seconds / DT if np.isfinite(self.seconds) else 0.0
+        if not (self.seconds > 0 and abs(steps - round(steps)) < 1e-6):
+            raise ConfigError(
+                "physics.seconds must be a positive multiple of the 0.01 s control "
+                f"period, got {self.seconds}"
+            )
+        for name in ("joint_noise", "push", "fall_weight", "progress_weight"):
+            value = getattr(self, name)
+            if not (np.isfinite(value) and value >= 0):
+                raise ConfigError(
+                    f"physics.{name} must be finite and >= 0, got {value}"
+                )
+
+    @property
+    def n_steps(self) -> int:
+        return round(self.seconds / DT)
+
+    @property
+    def three_d(self) -> bool:
+        return self.kind == "mjx"
+
+
+def term_names(physics: PhysicsConfig | None) -> tuple[str, ...]:
+    """The names of a run's fitness terms (6 planar, 9 in 3-D)."""
+    return TERM_NAMES if physics is not None and physics.three_d else fitness.TERM_NAMES
