@@ -8,6 +8,8 @@ fatal; XLA flags stay per process):
 - ``benchmarks.evolution``: the jitted SSGA chunk, k = 1 and batched k, against
   a numpy/Python SSGA (a smaller population than its default);
 - ``benchmarks.humanoid``: the MJX environment against MuJoCo C;
+- ``benchmarks.evaluator3d``: the 3-D evaluator (MuJoCo C through a host
+  call, and MJX) against ``mujoco.rollout`` at 1, 16, 64, 256 robots;
 - ``benchmarks.scaling``: throughput against N and against the device count,
   with the FLOPs roofline, and ``docs/scaling_curves.png``;
 - the GPU section: the scaling and population benchmarks again with
@@ -63,6 +65,7 @@ acc = h.accuracy(100)
 md = h.to_markdown(rows, acc, h.humanoid.default_config())
 print("RESULT " + json.dumps({"rows": rows, "accuracy": acc, "markdown": md}))
 """
+EVALUATOR3D_ARGS = ["--batches", "1", "16", "64", "256", "--steps", "100"]
 SCALING = """
 import json, sys
 from benchmarks import scaling
@@ -197,6 +200,14 @@ def summary_table(results: dict) -> list[str]:
             f"control steps/s | MuJoCo C {row['c_rollout']:,.0f} "
             f"| {row['mjx_env'] / row['c_rollout']:.3f}x |"
         )
+    ev3 = results.get("evaluator3d", {})
+    for row in ev3.get("result", {}).get("rows", []):
+        out.append(
+            f"| 3-D evaluator (MuJoCo C), {row['batch']} robots "
+            f"| {row['evaluator_c']:,.0f} control steps/s "
+            f"| mujoco.rollout {row['rollout']:,.0f} "
+            f"| {row['evaluator_c'] / row['rollout']:.2f}x |"
+        )
     sc = results.get("scaling", {})
     if "result" in sc:
         r = sc["result"]
@@ -250,6 +261,9 @@ def render(
         + "`)",
         "humanoid": "Humanoid, MJX against MuJoCo C (`benchmarks/humanoid.py`, "
         "1, 16 and 64 robots, 50 steps)",
+        "evaluator3d": "3-D evaluator (`python -m benchmarks.evaluator3d "
+        + " ".join(EVALUATOR3D_ARGS)
+        + "`)",
         "scaling": "Scaling and roofline (`benchmarks/scaling.py`)",
         "gpu": "GPU",
     }
@@ -270,7 +284,7 @@ def render(
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    names = ("population", "evolution", "humanoid", "scaling", "gpu")
+    names = ("population", "evolution", "humanoid", "evaluator3d", "scaling", "gpu")
     p.add_argument("--only", nargs="+", choices=names, default=list(names))
     p.add_argument("--out", default=str(DOC), help="page to write (docs/...)")
     args = p.parse_args(argv)
@@ -289,6 +303,10 @@ def main(argv=None) -> int:
             )
         elif name == "humanoid":
             results[name] = _run(HUMANOID, 600, cpu_env)
+        elif name == "evaluator3d":
+            results[name] = _run(
+                ["benchmarks.evaluator3d", *EVALUATOR3D_ARGS], 900, cpu_env, module=True
+            )
         elif name == "scaling":
             code = SCALING.format(quick=False, plot=str(PLOT), name=PLOT.name)
             results[name] = _run(code, 900, cpu_env)

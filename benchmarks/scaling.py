@@ -115,9 +115,7 @@ def flops_by_xla(n: int = 256, osc=None, config=None) -> dict[str, dict]:
         ),
         "ZMP (filter, support distance)": _cost(jax.vmap(zmp_distance), f0, obs),
         "fitness sums": _cost(
-            jax.vmap(
-                lambda a, o, z: fitness.accumulate(a, o, z, params, True, config)
-            ),
+            jax.vmap(lambda a, o, z: fitness.accumulate(a, o, z, params, True, config)),
             acc0,
             obs,
             zmp_out,

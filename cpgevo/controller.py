@@ -69,3 +69,12 @@ class Controller:
 
         osc_state = oscillator.default_state()
         return jax.lax.scan(body, osc_state, None, length=n_steps)[1]
+
+    def rollout_genes(self, genes: jax.Array, n_steps: int) -> jax.Array:
+        """Targets ``q[N, n_steps, 12]`` of ``genes[N, 53]``, one genome at a
+        time (``lax.map``): a genome's targets are then the same to the last
+        bit whatever batch, device split or batch width it comes in (a vmap
+        lets XLA vectorise differently per width, about 1 ulp apart, and a
+        walk in 3-D can turn on 1e-8 rad: docs/decisions.md, "The 3-D
+        fitness")."""
+        return jax.lax.map(lambda g: self.rollout(*self.decode(g), n_steps), genes)

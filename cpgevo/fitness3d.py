@@ -29,14 +29,16 @@ it is scored. Per walk::
 
     f = Eq. (13)'s terms and the ZMP term, measured in 3-D, over the scored
         steps before the fall (``fitness.combine`` with the run's weights)
-      + fall_weight * (1 - t_fall / S)                (0 for a walk that stays up)
+      + fall_weight * (1 - t_fall / (2 S))   if it falls (0 for a walk that stays up)
       + progress_weight * (1 - clip(x_fwd / (d_v S), -1, 1))
 
-``t_fall`` is the time of the first fall (``S`` if none), ``x_fwd`` the
-trunk's forward progress up to it. Survival dominates (weight 1 against terms
-of a few hundredths), then walking forward at d_v, then the paper's gait
-quality. The genome's fitness is the mean over the K starts (``aggregate =
-"worst"`` takes the maximum).
+``t_fall`` is the time of the first fall, ``x_fwd`` the trunk's forward
+progress up to it. Survival dominates (weight 1 against terms of a few
+hundredths): any fall costs at least half the weight, an earlier one more
+(a plain ``1 - t_fall / S`` let a late fall in one start of K cost less than
+a little more speed: measured, docs/results.md); then walking forward at d_v,
+then the paper's gait quality. The genome's fitness is the mean over the K
+starts (``aggregate = "worst"`` takes the maximum).
 
 The K starts are drawn once per run from its seed (common random numbers): a
 genome keeps its fitness, so the steady-state GA's elitism is not fooled by a
@@ -64,7 +66,7 @@ import mujoco
 import numpy as np
 from mujoco import rollout as mj_rollout
 
-from cpgevo import fitness, genome, humanoid, walker2d
+from cpgevo import fitness, humanoid, walker2d
 from cpgevo.controller import Controller
 from cpgevo.errors import ConfigError
 from cpgevo.oscillator import CONTROL_PERIOD_S
@@ -367,7 +369,7 @@ def score_walk(obs, params: fitness.FitnessParams, fconfig, physics: PhysicsConf
     progress = jnp.clip(forward / (params.desired_speed * horizon), -1.0, 1.0)
     f = (
         fitness.combine(terms6, params.weights)
-        + physics.fall_weight * (1.0 - t_fall / horizon)
+        + physics.fall_weight * jnp.where(first < n, 1.0 - 0.5 * t_fall / horizon, 0.0)
         + physics.progress_weight * (1.0 - progress)
     )
     extra = jnp.stack([t_fall, forward / horizon, (first >= n).astype(jnp.float32)])
@@ -398,7 +400,7 @@ def evaluator(physics: PhysicsConfig, seed: int):
         finite_genes = jnp.all(jnp.isfinite(genes), axis=-1)
         genes = jnp.where(finite_genes[:, None], genes, 0.0)
         legs = Controller(osc=osc, reading=fconfig.reading, feet=env.feet)
-        targets = jax.vmap(lambda g: legs.rollout(*genome.decode(g), t))(genes)
+        targets = legs.rollout_genes(genes, t)
         targets = jnp.repeat(targets, k, axis=0)  # [N*K, T, 12], genome-major
         qpos0 = jnp.tile(jnp.asarray(qpos_k, jnp.float32), (n, 1))
         qvel0 = jnp.tile(jnp.asarray(qvel_k, jnp.float32), (n, 1))

@@ -286,7 +286,7 @@ def servo_targets(env: humanoid.HumanoidEnv, genes, n_steps: int) -> np.ndarray:
 
 def _targets(genes, osc, reading, feet, n_steps):
     legs = Controller(osc=osc, reading=reading, feet=feet)
-    return jax.vmap(lambda g: legs.rollout(*legs.decode(g), n_steps))(genes)
+    return legs.rollout_genes(genes, n_steps)  # as the 3-D fitness computes them
 
 
 _targets_jit = jax.jit(_targets, static_argnums=(2, 4))

@@ -213,9 +213,15 @@ def put_replicated(tree: Any, mesh: Mesh) -> Any:
 
 def put_on(tree: Any, mesh: Mesh) -> Any:
     """``tree`` committed where a jitted function over ``mesh`` expects it:
-    replicated on a multi-device mesh, on the one device otherwise."""
+    replicated over the mesh (one device or several).
+
+    Also on a 1-device mesh as a ``NamedSharding`` of that mesh, not the bare
+    device: a function jitted with ``out_shardings`` over the mesh returns
+    arrays whose type names the mesh, and a state put on the bare device has
+    another type, so the first call with the returned state compiled the
+    whole chunk again (``test_chunk_compiles_once``)."""
     if mesh.devices.size == 1:
-        return jax.device_put(tree, mesh.devices.flat[0])
+        return jax.device_put(tree, replicated(mesh))
     return put_replicated(tree, mesh)
 
 

@@ -1,0 +1,187 @@
+"""Speed of the 3-D evaluator (cpgevo.fitness3d) against ``mujoco.rollout``.
+
+For batches of robots (default 1, 16, 64, 256) walking a real gait (the
+3-D fixture genome's servo targets, so with steps and foot impacts), on the
+project's model and physics options, control steps/s (one step = 0.01 s =
+``n_substeps`` physics steps), medians of ``--repeats`` timed calls after a
+warm-up:
+
+* ``rollout``: ``mujoco.rollout`` alone, controls given, on as many threads
+  as this process may use (the baseline, measured in the same run);
+* ``evaluator C``: the whole jitted 3-D evaluator with ``impl = "c"``
+  (oscillator and servo targets in JAX, one ``jax.pure_callback`` running
+  ``mujoco.rollout`` over the batch, the fitness scored in JAX);
+* ``callback/step``: the alternative a closed-loop controller needs, one
+  ``pure_callback`` per control step inside a jitted ``lax.scan`` (state in
+  and out of MuJoCo C every 0.01 s), controls given;
+* ``evaluator MJX``: the evaluator with ``impl = "jax"`` (MJX, float32),
+  the GPU path, fewer repeats.
+
+Compile times are lower + compile of the jitted evaluator. Prints markdown.
+
+Run: ``python -m benchmarks.evaluator3d [--batches 1 16 64 256] [--steps 100]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import time
+from pathlib import Path
+
+import jax
+
+from cpgevo import jaxcache
+
+jaxcache.setup()
+
+import jax.numpy as jnp  # noqa: E402
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
+from mujoco import rollout as mj_rollout  # noqa: E402
+
+from cpgevo import fitness, fitness3d, oscillator, physics, screen  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+FIXTURE = ROOT / "tests" / "fixtures" / "walking_genome_3d.json"
+
+
+def _median(fn, repeats: int) -> float:
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        jax.block_until_ready(fn())
+        times.append(time.perf_counter() - t)
+    return statistics.median(times)
+
+
+def _per_step_callback(cphys: fitness3d.CPhysics):
+    """A jitted ``(state0[B, ns], ctrl[T, B, nu]) -> state[B, ns]``: one host
+    call per control step (``mujoco.rollout`` of ``n_substeps`` steps)."""
+    m, n_sub = cphys.model, cphys.env.config.n_substeps
+    pool = mj_rollout.Rollout(nthread=cphys.threads)
+    datas = [mujoco.MjData(m) for _ in range(cphys.threads)]
+
+    def host(state, ctrl):
+        state = np.asarray(state, np.float64)
+        ctrl = np.repeat(np.asarray(ctrl, np.float64)[:, None], n_sub, axis=1)
+        out, _ = pool.rollout(m, datas, state, ctrl)
+        return out[:, -1].astype(np.float32)
+
+    def run(state0, ctrls):
+        def body(s, u):
+            shape = jax.ShapeDtypeStruct(s.shape, jnp.float32)
+            s = jax.pure_callback(host, shape, s, u, vmap_method="broadcast_all")
+            return s, None
+
+        return jax.lax.scan(body, state0, ctrls)[0]
+
+    return jax.jit(run), pool
+
+
+def measure(batches=(1, 16, 64, 256), n_steps=100, repeats=3, mjx=True) -> dict:
+    genes = np.asarray(json.loads(FIXTURE.read_text())["genes"], np.float32)
+    fc = fitness.default_config()
+    ec = fitness3d.env_config(fc)
+    env = fitness3d._env(ec)
+    cphys = fitness3d.c_physics(ec)
+    m, n_sub = cphys.model, ec.n_substeps
+    targets1 = screen.servo_targets(env, genes[None], n_steps)[0]
+    params, osc = fitness.default_params(), oscillator.default_params()
+    seconds = n_steps * 0.01
+    fc_short = fitness.FitnessConfig(warmup_steps=min(fc.warmup_steps, n_steps // 2))
+    rows = []
+    for b in batches:
+        row = {"batch": b, "steps": n_steps}
+        # Baseline: mujoco.rollout, physics only, controls given.
+        q0 = np.tile(env.robot.stand_qpos, (b, 1))
+        state0 = cphys.initial_state(q0, np.zeros((b, m.nv)))
+        ctrl = np.zeros((b, n_steps, m.nu))
+        ctrl[:, :, env.robot.leg_actuator] = targets1
+        ctrl = np.repeat(ctrl, n_sub, axis=1)
+        datas = [mujoco.MjData(m) for _ in range(cphys.threads)]
+        with mj_rollout.Rollout(nthread=cphys.threads) as pool:
+            pool.rollout(m, datas, state0, ctrl)
+            t = _median(lambda: pool.rollout(m, datas, state0, ctrl), repeats)  # noqa: B023
+        row["rollout"] = b * n_steps / t
+        # The evaluator, C physics.
+        g = jnp.asarray(np.tile(genes, (b, 1)))
+        for impl in ("c", "jax") if mjx else ("c",):
+            ph = physics.PhysicsConfig(kind="mjx", impl=impl, seconds=seconds, starts=1)
+            ev = fitness3d.evaluator(ph, 0)
+            fn = jax.jit(lambda x, ev=ev: ev(x, params, fc_short, osc))
+            t0 = time.perf_counter()
+            compiled = fn.lower(g).compile()
+            row[f"compile_{impl}_s"] = time.perf_counter() - t0
+            jax.block_until_ready(compiled(g))
+            reps = repeats if impl == "c" else 1
+            t = _median(lambda c=compiled: c(g), reps)  # noqa: B023
+            row[f"evaluator_{impl}"] = b * n_steps / t
+        # One callback per control step.
+        step_fn, pool = _per_step_callback(cphys)
+        s0 = jnp.asarray(state0, jnp.float32)
+        u = jnp.asarray(
+            np.transpose(ctrl[:, n_sub - 1 :: n_sub], (1, 0, 2)), jnp.float32
+        )
+        jax.block_until_ready(step_fn(s0, u))
+        t = _median(lambda: step_fn(s0, u), repeats)  # noqa: B023
+        pool.close()
+        row["callback_per_step"] = b * n_steps / t
+        row["threads"] = cphys.threads
+        rows.append(row)
+        print(json.dumps(row), flush=True)
+    return {"rows": rows}
+
+
+def markdown(result: dict) -> str:
+    rows = result["rows"]
+    mjx = "evaluator_jax" in rows[0]
+    lines = [
+        "3-D evaluator (cpgevo.fitness3d), a walking gait (the 3-D fixture), "
+        f"{rows[0]['steps']} control steps, {rows[0]['threads']} threads. Control "
+        "steps/s; ratios against `mujoco.rollout` (physics only, controls given) "
+        "at the same batch, measured in the same run.",
+        "",
+        "| robots | mujoco.rollout | evaluator C | C / rollout | callback per step "
+        "| per step / rollout |"
+        + (" evaluator MJX | MJX / rollout |" if mjx else "")
+        + " compile C (s) |"
+        + (" compile MJX (s) |" if mjx else ""),
+        "| ---: | ---: | ---: | ---: | ---: | ---: |"
+        + (" ---: | ---: |" if mjx else "")
+        + " ---: |"
+        + (" ---: |" if mjx else ""),
+    ]
+    for r in rows:
+        base = r["rollout"]
+        line = (
+            f"| {r['batch']} | {base:,.0f} | {r['evaluator_c']:,.0f} | "
+            f"{r['evaluator_c'] / base:.2f} | {r['callback_per_step']:,.0f} | "
+            f"{r['callback_per_step'] / base:.2f} |"
+        )
+        if mjx:
+            line += f" {r['evaluator_jax']:,.0f} | {r['evaluator_jax'] / base:.3f} |"
+        line += f" {r['compile_c_s']:.1f} |"
+        if mjx:
+            line += f" {r['compile_jax_s']:.1f} |"
+        lines.append(line)
+    return "\n".join(lines)
+
+
+def main(argv=None) -> str:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--batches", type=int, nargs="+", default=[1, 16, 64, 256])
+    p.add_argument("--steps", type=int, default=100)
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--no-mjx", action="store_true")
+    args = p.parse_args(argv)
+    r = measure(tuple(args.batches), args.steps, args.repeats, not args.no_mjx)
+    text = markdown(r)
+    print(text)
+    print("RESULT " + json.dumps({"result": r, "markdown": text}))
+    return text
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,269 @@
+"""Evolution with 3-D physics in the loop (cpgevo.fitness3d, [physics]).
+
+Tiny on purpose: populations of 6, 2 starts, horizons of 0.3 s (30 control
+cycles after a 0.1 s warm-up), MuJoCo C physics (no MJX compile) except where
+MJX itself is the subject.
+"""
+
+import json
+
+import numpy as np
+import pytest
+
+from cpgevo import (
+    checkpoint,
+    cli,
+    config,
+    evolution,
+    fitness,
+    fitness3d,
+    physics,
+    runfolder,
+    screen,
+)
+from cpgevo.errors import ConfigError, MissingPathError
+
+
+def tiny3d(**overrides):
+    base = {
+        "preset": "quick3d",
+        "evolution": {"population": 6, "generations": 4, "children": 2, "seed": 2},
+        "run": {"chunk": 2, "checkpoint_every": 2, "log_every": 1, "figures": False},
+        "fitness": {"warmup_steps": 10},
+        "physics": {"seconds": 0.3, "starts": 2, "impl": "c"},
+    }
+    for section, values in overrides.items():
+        base.setdefault(section, {}).update(values)
+    return config.from_dict(base)
+
+
+def quiet(**kw):
+    return dict(progress=False, log=lambda s: None, **kw)
+
+
+def final_state(path):
+    return checkpoint.restore(path / "checkpoints")[1]
+
+
+@pytest.fixture(scope="module")
+def fixture_genes():
+    from pathlib import Path
+
+    d = Path(__file__).parent / "fixtures"
+    return np.stack(
+        [
+            np.asarray(json.loads((d / f).read_text())["genes"], np.float32)
+            for f in ("walking_genome_3d.json", "walking_genome.json")
+        ]
+    )
+
+
+# -- the evaluator against the references ----------------------------------------
+
+
+def test_c_walks_are_screen_c_walk(fixture_genes):
+    """The evaluator's MuJoCo C rollout is `screen.c_walk`'s walk: same first
+    fall (to the control cycle) and forward distance, from the standing start."""
+    fc = fitness.default_config()
+    ec = fitness3d.env_config(fc)
+    env = fitness3d._env(ec)
+    targets = screen.servo_targets(env, fixture_genes, 150)
+    ref = screen.c_walk(env, targets)
+    n = len(fixture_genes)
+    obs = fitness3d.c_physics(ec).run(
+        np.tile(env.robot.stand_qpos, (n, 1)), np.zeros((n, env.mj_model.nv)), targets
+    )
+    cos = np.cos(ec.fall_tilt)
+    for i in range(n):
+        fell = (obs[i, :, 4] < cos) | (obs[i, :, 2] < ec.fall_height)
+        first = (np.argmax(fell) + 1) * 0.01 if fell.any() else 1.5
+        assert first == pytest.approx(ref["first_fall_s"][i])
+        end = np.argmax(fell) if fell.any() else -1
+        x0 = env.robot.stand_qpos[0]
+        assert obs[i, end, 0] - x0 == pytest.approx(ref["forward_m"][i], abs=1e-6)
+    # The fixture pair: the 3-D gait stays up, the paper preset's best falls.
+    assert not ref["fell"][0] and ref["fell"][1]
+
+
+def test_evaluator_scores_survival_and_progress(fixture_genes):
+    """Over 1.5 s from 2 starts: the walking fixture stays up (fitness mostly
+    its gait terms), the paper preset's best falls (survival term), in C."""
+    ph = physics.PhysicsConfig(kind="mjx", impl="c", seconds=1.5, starts=2)
+    m = fitness3d.walk_metrics(fixture_genes, ph)
+    assert m["upright_fraction"].tolist() == [1.0, 0.0]
+    assert m["survival_s"][0] == pytest.approx(1.5)
+    assert m["survival_s"][1] < 1.0
+    assert m["forward_speed"][0] > 0.05
+    assert m["fitness"][0] < m["fitness"][1]
+    # Rows are independent: the same genome alone scores the same.
+    alone = fitness3d.walk_metrics(fixture_genes[1:], ph)
+    assert alone["fitness"][0] == m["fitness"][1]
+
+
+def test_mjx_impl_agrees_with_c(fixture_genes):
+    """MJX (float32) and MuJoCo C (float64) score the same walks alike over
+    1 s: the same fate, survival to the cycle, forward speed within 5 mm/s."""
+    ph = physics.PhysicsConfig(kind="mjx", impl="c", seconds=1.0, starts=1)
+    c = fitness3d.walk_metrics(fixture_genes, ph)
+    j = fitness3d.walk_metrics(fixture_genes, physics.PhysicsConfig(
+        kind="mjx", impl="jax", seconds=1.0, starts=1))  # fmt: skip
+    np.testing.assert_array_equal(c["upright_fraction"], j["upright_fraction"])
+    np.testing.assert_allclose(c["survival_s"], j["survival_s"], atol=0.03)
+    np.testing.assert_allclose(c["forward_speed"], j["forward_speed"], atol=0.005)
+
+
+def test_starts_are_the_runs_own():
+    ph = physics.PhysicsConfig(kind="mjx", starts=3, joint_noise=0.02, push=0.1)
+    robot = fitness3d._env(fitness3d.env_config(fitness.default_config())).robot
+    q1, v1 = fitness3d.starts(ph, 5, robot)
+    q2, v2 = fitness3d.starts(ph, 5, robot)
+    q3, _ = fitness3d.starts(ph, 6, robot)
+    np.testing.assert_array_equal(q1, q2)
+    np.testing.assert_array_equal(v1, v2)
+    np.testing.assert_array_equal(q1[0], robot.stand_qpos)  # start 0: standing
+    assert np.all(v1[0] == 0) and np.any(v1[1:, :2] != 0)
+    assert not np.array_equal(q1[1:], q3[1:])
+    dev = (q1[1:] - robot.stand_qpos)[:, robot.leg_qpos_adr]
+    assert 0.01 < dev.std() < 0.03
+
+
+# -- the driver with 3-D physics ---------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def planar_run(tmp_path_factory):
+    """A tiny planar run to seed from."""
+    path = tmp_path_factory.mktemp("planar") / "run"
+    cfg = config.from_dict(
+        {
+            "preset": "quick",
+            "evolution": {"population": 10, "generations": 4, "seed": 1},
+            "run": {"chunk": 2, "checkpoint_every": 2, "figures": False},
+            "fitness": {"n_steps": 20, "warmup_steps": 5},
+        }
+    )
+    evolution.evolve(cfg, path, **quiet())
+    return path
+
+
+@pytest.fixture(scope="module")
+def run3d(tmp_path_factory, planar_run):
+    path = tmp_path_factory.mktemp("r3d") / "run"
+    evolution.evolve(tiny3d(), path, init_from=planar_run, **quiet())
+    return path
+
+
+def test_3d_run_is_seeded_and_records_it(run3d, planar_run):
+    record = json.loads((run3d / "config.json").read_text())
+    assert record["config"]["physics"]["kind"] == "mjx"
+    seed = record["init_from"]
+    assert seed["path"] == str(planar_run.resolve())
+    assert (seed["taken"], seed["sampled"]) == (6, 0)
+    src = checkpoint.restore(planar_run / "checkpoints")[1]
+    best6 = src["genes"][np.argsort(src["fitness"], kind="stable")[:6]]
+    gen0 = checkpoint.restore(run3d / "checkpoints", step=0)[1]
+    np.testing.assert_array_equal(gen0["genes"], best6)
+    best = json.loads((run3d / "best.json").read_text())
+    assert list(best["terms"]) == list(physics.TERM_NAMES)
+    assert 0.0 < best["terms"]["survival_s"] <= 0.3 + 1e-6
+
+
+def test_3d_resume_equals_uninterrupted(tmp_path, run3d, planar_run):
+    part = tmp_path / "part"
+    r = evolution.evolve(tiny3d(), part, init_from=planar_run, until=2, **quiet())
+    assert r.status == "stopped"
+    r = evolution.resume(part, **quiet())
+    assert r.status == "finished"
+    a, b = final_state(run3d), final_state(part)
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+    assert (run3d / "best.json").read_text() == (part / "best.json").read_text()
+
+
+def test_3d_chunk_compiles_once(tmp_path, run3d, planar_run):
+    """The 3-D evaluator is one object per (physics, seed): a second run and a
+    resume in the same process reuse the compiled chunk."""
+    cfg = tiny3d()
+    ev = evolution.default_evaluator(cfg)
+    assert ev is evolution.default_evaluator(cfg)
+    chunk = evolution._chunk_fn(cfg, ev, False)
+    before = chunk._cache_size()
+    assert before == 1  # the run3d fixture compiled it
+    part = tmp_path / "again"
+    evolution.evolve(cfg, part, init_from=planar_run, until=2, **quiet())
+    evolution.resume(part, **quiet())
+    assert evolution._chunk_fn(cfg, ev, False) is chunk
+    assert chunk._cache_size() == before
+
+
+def test_3d_sweep(tmp_path):
+    sweep = config.sweep_from_dict(
+        tiny3d(), {"runs": [{"name": "a"}, {"name": "fast", "desired_speed": 0.2}]}
+    )
+    evolution.run_sweep(sweep, tmp_path / "s", **quiet())
+    for name in ("a", "fast"):
+        best = json.loads((tmp_path / "s" / "runs" / name / "best.json").read_text())
+        assert set(best["terms"]) == set(physics.TERM_NAMES)
+    summary = json.loads((tmp_path / "s" / "summary.json").read_text())
+    assert summary["term_names"] == list(physics.TERM_NAMES)
+
+
+# -- bad input ----------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "section, message",
+    [
+        ({"kind": "bullet"}, "physics.kind must be one of planar, mjx"),
+        ({"starts": 0}, "physics.starts must be at least 1"),
+        ({"seconds": 0.015}, "positive multiple of the 0.01 s control period"),
+        ({"seconds": -1.0}, "positive multiple"),
+        ({"seconds": 0.05}, "longer than the warm-up"),
+        ({"impl": "warp"}, "physics.impl must be one of"),
+        ({"joint_noise": -0.1}, "physics.joint_noise must be finite and >= 0"),
+    ],
+)
+def test_bad_physics_config(section, message):
+    with pytest.raises(ConfigError, match=message):
+        tiny3d(physics=section)
+
+
+def test_init_from_bad_sources(tmp_path, planar_run):
+    cfg = tiny3d()
+    out = tmp_path / "out"
+    with pytest.raises(MissingPathError, match="run folder not found"):
+        evolution.evolve(cfg, out, init_from=tmp_path / "nowhere", **quiet())
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(ConfigError, match="not a run folder"):
+        evolution.evolve(cfg, out, init_from=tmp_path / "empty", **quiet())
+    # Genes of another length (a hand-edited or foreign checkpoint).
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    (bad / "config.json").write_text((planar_run / "config.json").read_text())
+    tree = final_state(planar_run)
+    tree["genes"] = tree["genes"][:, :50]
+    checkpoint.save(bad / "checkpoints", 4, tree, {})
+    with pytest.raises(ConfigError, match="this run's have 53 genes"):
+        evolution.evolve(cfg, out, init_from=bad, **quiet())
+    assert not out.exists()  # nothing written
+
+
+def test_init_from_fills_a_small_source(planar_run):
+    bounds = config.preset("quick").bounds
+    genes, rec = runfolder.seed_population(planar_run, 14, bounds, 0)
+    assert genes.shape == (14, 53) and (rec["taken"], rec["sampled"]) == (10, 4)
+
+
+def test_cli_bad_physics_is_one_line(tmp_path, capsys):
+    with pytest.raises(SystemExit) as exc:
+        cli.main(["evolve", "--physics", "bullet", "--out", str(tmp_path / "x")])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--physics" in err[0]
+    assert not (tmp_path / "x").exists()
+    code = cli.main(["evolve", "--preset", "quick3d", "--init-from",
+                     str(tmp_path / "none"), "--out", str(tmp_path / "y")])  # fmt: skip
+    assert code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--init-from" in err[0]
+    assert not (tmp_path / "y").exists()
