@@ -23,8 +23,12 @@ $(STAMP): pyproject.toml
 
 setup: $(STAMP)
 
+# The planar search (the paper's method, quick preset), then a short 3-D stage
+# seeded from its population (beyond the paper: docs/results.md).
 run: $(STAMP)
-	$(BIN)/cpgevo evolve --preset quick --out runs/quick-$$(date +%Y%m%d-%H%M%S)
+	@d=runs/quick-$$(date +%Y%m%d-%H%M%S); \
+	$(BIN)/cpgevo evolve --preset quick --out $$d/planar && \
+	$(BIN)/cpgevo evolve --preset quick3d --init-from $$d/planar --out $$d/3d
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q

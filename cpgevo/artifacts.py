@@ -73,6 +73,8 @@ def write_results(
             ],
         }
         write_json(m.dir / BEST_FILE, best)
+        if m.cfg.physics.three_d:
+            _check_3d(m.dir, m.cfg, genes, log)
         if m.cfg.run.figures:
             _figures(m.dir, m.cfg, one, snaps, log)
         summary.append(
@@ -82,11 +84,27 @@ def write_results(
         _write_summary(run_dir, sweep, summary, names, log)
 
 
+def _check_3d(run_dir: Path, cfg, genes, log) -> None:
+    """A 3-D run's best in MuJoCo C beyond its horizon (``walk_check.json``)."""
+    from cpgevo import fitness3d
+
+    try:
+        check = fitness3d.check_walk(genes, cfg.fitness)
+        write_json(run_dir / fitness3d.CHECK_FILE, check)
+        log("cpgevo: " + fitness3d.describe_check(check))
+    except Exception as err:  # a check must not lose a finished run
+        log(f"cpgevo: warning: the MuJoCo C check of the best failed: {err}")
+
+
 def _figures(run_dir: Path, cfg, one: dict, snaps, log) -> None:
     """Figs. 6, 7 and 8; one that cannot be drawn is reported, not fatal."""
     rows = read_metrics(run_dir / METRICS_FILE)
     try:
         plots.plot_fitness(rows, run_dir / "fig8_fitness.png")
+        if cfg.physics.three_d:
+            plots.plot_fitness_3d(
+                rows, run_dir / "fig8_3d.png", cfg.fitness_params.desired_speed
+            )
         b = int(np.argmin(one["fitness"]))
         W, _ = genome.decode(jnp.asarray(one["genes"][b]))
         plots.plot_structure(
@@ -197,6 +215,14 @@ def describe(run_dir: str | os.PathLike) -> str:
     if best is not None:
         lines.append(best)
         lines.append(f"best genome: {run_dir / BEST_FILE}")
+        check = run_dir / "walk_check.json"  # fitness3d.CHECK_FILE (3-D runs)
+        if check.is_file():
+            try:
+                from cpgevo import fitness3d
+
+                lines.append(fitness3d.describe_check(read_json(check)))
+            except (*_MALFORMED, KeyError, TypeError) as err:
+                lines.append(f"{check}: unreadable ({err})")
     else:
         rows = read_metrics(run_dir / METRICS_FILE)
         if rows:

@@ -216,16 +216,19 @@ def _preset_overrides(name: str) -> dict[str, dict[str, Any]]:
         # seeded from a quick run (`--init-from`), as `make run` does
         # (docs/results.md, "Evolution in 3-D").
         return {
+            # Eq. (14)'s mutation scales 10x the paper's: 30 generations, not
+            # 30 000. K = 8 starts of 8 s (docs/results.md: 4 starts of 4 s
+            # gave gaits that fall from half of the unseen starts).
             "evolution": {
                 "population": 32,
-                "generations": 40,
+                "generations": 30,
                 "children": 16,
                 "alpha": 0.1,
                 "beta": 0.1,
-            },  # fmt: skip
+            },
             "run": {"checkpoint_every": 10, "chunk": 5, "log_every": 1},
             "fitness_params": stable,
-            "physics": {"kind": "mjx", "seconds": 4.0, "starts": 4},
+            "physics": {"kind": "mjx", "seconds": 8.0, "starts": 8},
         }
     raise ConfigError(
         f"preset: unknown preset {name!r}{_suggest(name, PRESETS)}; "

@@ -437,3 +437,77 @@ def walk_metrics(genes, physics: PhysicsConfig, fconfig=None, params=None,
     out = {"fitness": np.asarray(fit)}
     out.update({n: np.asarray(terms[:, i]) for i, n in enumerate(TERM_NAMES)})
     return out
+
+
+# -- the check of a result ---------------------------------------------------------
+
+CHECK_FILE = "walk_check.json"
+
+
+def check_walk(
+    genes,
+    fconfig: fitness.FitnessConfig | None = None,
+    standing_s: float = 10.0,
+    perturbed_s: float = 20.0,
+    n_perturbed: int = 32,
+    noise: float = 0.02,
+    seed: int = 1,
+) -> dict:
+    """Does ``genes`` walk in MuJoCo C (float64), arms at 0, with the servo
+    targets the evaluator computes (``screen.c_walk``)? From the standing
+    start for ``standing_s``, and from ``n_perturbed`` starts with ``noise``
+    rad on every joint (a NumPy stream per start from ``seed``, not the
+    run's own starts) for ``perturbed_s``. Speeds are forward progress over
+    the time up (m/s)."""
+    from cpgevo import screen
+
+    fconfig = fitness.default_config() if fconfig is None else fconfig
+    cfg = env_config(fconfig)
+    genes = np.asarray(genes, np.float32).reshape(1, -1)
+    stand = screen.c_first_fall(genes, standing_s, cfg)
+    pert = screen.c_first_fall(
+        np.repeat(genes, n_perturbed, 0), perturbed_s, cfg, noise, seed
+    )
+    up = ~pert["fell"]
+    speed = pert["forward_m"] / pert["first_fall_s"]
+    return {
+        "physics": "MuJoCo C (float64), arms at 0",
+        "standing": {
+            "seconds": standing_s,
+            "first_fall_s": float(stand["first_fall_s"][0]),
+            "fell": bool(stand["fell"][0]),
+            "forward_speed": float(stand["forward_m"][0] / stand["first_fall_s"][0]),
+        },
+        "perturbed": {
+            "seconds": perturbed_s,
+            "starts": n_perturbed,
+            "joint_noise_rad": noise,
+            "seed": seed,
+            "stay_up": int(up.sum()),
+            "first_fall_s": pert["first_fall_s"].tolist(),
+            "forward_speed": speed.tolist(),
+            "speed_up_min": float(speed[up].min()) if up.any() else None,
+            "speed_up_median": float(np.median(speed[up])) if up.any() else None,
+        },
+    }
+
+
+def describe_check(c: dict) -> str:
+    """One line of :func:`check_walk`'s result."""
+    s, p = c["standing"], c["perturbed"]
+    stand = (
+        f"walks {s['seconds']:g} s at {s['forward_speed']:.3f} m/s"
+        if not s["fell"]
+        else f"falls at {s['first_fall_s']:.2f} s"
+    )
+    speeds = ""
+    if p["stay_up"]:
+        speeds = (
+            f" (speed min {p['speed_up_min']:.3f}, median "
+            f"{p['speed_up_median']:.3f} m/s)"
+        )
+    return (
+        f"MuJoCo C check: from standing {stand}; {p['stay_up']} of {p['starts']} "
+        f"perturbed starts ({p['joint_noise_rad']:g} rad) stay up {p['seconds']:g} s"
+        + speeds
+    )

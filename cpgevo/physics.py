@@ -52,8 +52,8 @@ class PhysicsConfig:
 
     kind: str = "planar"
     impl: str = "auto"
-    seconds: float = 4.0
-    starts: int = 4
+    seconds: float = 8.0
+    starts: int = 8
     joint_noise: float = 0.02
     push: float = 0.0
     aggregate: str = "mean"

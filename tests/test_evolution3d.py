@@ -6,11 +6,18 @@ MJX itself is the subject.
 """
 
 import json
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
 
+import jax
 import numpy as np
 import pytest
 
 from cpgevo import (
+    artifacts,
     checkpoint,
     cli,
     config,
@@ -47,8 +54,6 @@ def final_state(path):
 
 @pytest.fixture(scope="module")
 def fixture_genes():
-    from pathlib import Path
-
     d = Path(__file__).parent / "fixtures"
     return np.stack(
         [
@@ -166,6 +171,12 @@ def test_3d_run_is_seeded_and_records_it(run3d, planar_run):
     best = json.loads((run3d / "best.json").read_text())
     assert list(best["terms"]) == list(physics.TERM_NAMES)
     assert 0.0 < best["terms"]["survival_s"] <= 0.3 + 1e-6
+    # The best is checked in MuJoCo C beyond the horizon, and `show` says so.
+    check = json.loads((run3d / fitness3d.CHECK_FILE).read_text())
+    assert check["perturbed"]["starts"] == 32
+    assert len(check["perturbed"]["first_fall_s"]) == 32
+    text = artifacts.describe(run3d)
+    assert "survival_s" in text and "MuJoCo C check: from standing" in text
 
 
 def test_3d_resume_equals_uninterrupted(tmp_path, run3d, planar_run):
@@ -267,3 +278,49 @@ def test_cli_bad_physics_is_one_line(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--init-from" in err[0]
     assert not (tmp_path / "y").exists()
+
+
+# -- devices ---------------------------------------------------------------------------
+
+DEVICES = textwrap.dedent(
+    """
+    import json, os, sys
+    os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=" + sys.argv[1]
+    import jax
+    jax.config.update("jax_compilation_cache_dir", sys.argv[3])
+    sys.path.insert(0, sys.argv[4])
+    from test_evolution3d import tiny3d, quiet
+    from cpgevo import checkpoint, evolution
+    cfg = tiny3d(evolution={"population": 7, "children": 4}, run={"devices": 0})
+    evolution.evolve(cfg, sys.argv[2], **quiet())
+    best = json.load(open(os.path.join(sys.argv[2], "best.json")))
+    tree = checkpoint.restore(os.path.join(sys.argv[2], "checkpoints"), step=0)[1]
+    print("RESULT " + json.dumps({"devices": jax.device_count(),
+          "fitness": best["fitness"], "genes": best["genes"],
+          "initial": tree["fitness"].tolist()}))
+    """
+)
+
+
+def test_3d_run_on_one_and_four_devices(tmp_path):
+    """7 genomes and k = 4 children split over 4 forced devices: the same run.
+    The MuJoCo C walks are gathered into one host call (each row is computed
+    alone, in float64); the JAX scoring around them is partitioned and may
+    round a float32 sum differently (measured: 3.5e-8 in a fitness of 0.038)."""
+    cache = jax.config.jax_compilation_cache_dir or ""
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    env["JAX_PLATFORMS"] = "cpu"
+    out = {}
+    for n in (1, 4):
+        proc = subprocess.run(
+            [sys.executable, "-c", DEVICES, str(n), str(tmp_path / str(n)), cache,
+             str(Path(__file__).parent)],
+            capture_output=True, text=True, env=env, timeout=600,
+        )  # fmt: skip
+        assert proc.returncode == 0, proc.stderr[-3000:]
+        line = [x for x in proc.stdout.splitlines() if x.startswith("RESULT ")][-1]
+        out[n] = json.loads(line[len("RESULT ") :])
+    assert (out[1]["devices"], out[4]["devices"]) == (1, 4)
+    np.testing.assert_allclose(out[1]["initial"], out[4]["initial"], rtol=1e-6)
+    assert out[1]["genes"] == out[4]["genes"]
+    assert out[1]["fitness"] == pytest.approx(out[4]["fitness"], rel=1e-6)

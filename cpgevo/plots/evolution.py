@@ -112,6 +112,38 @@ def plot_fitness(rows: Sequence[dict], path, title: str = "") -> Path:
     return save_figure(fig, path, tight=True)
 
 
+def plot_fitness_3d(rows: Sequence[dict], path, desired_speed: float = 0.1) -> Path:
+    """Fig. 8 of a 3-D run: best and mean fitness, and the best genome's
+    survival (mean time to the first fall, fraction of starts that stay up)
+    and forward speed per generation (rows of metrics.jsonl)."""
+    plt = _plt()
+    gen = np.array([r["generation"] for r in rows], float)
+
+    def term(name):
+        return np.array([r["terms"][name] for r in rows], float)
+
+    fig, axes = plt.subplots(3, 1, figsize=(6, 7), sharex=True)
+    axes[0].plot(gen, [r["best"] for r in rows], label="best")
+    axes[0].plot(gen, [r["mean"] for r in rows], label="population mean", alpha=0.7)
+    axes[0].set_ylabel("3-D fitness (lower is better)")
+    axes[0].legend()
+    axes[1].plot(gen, term("survival_s"), label="mean time to first fall (s)")
+    ax2 = axes[1].twinx()
+    ax2.plot(gen, term("upright_fraction"), color="tab:green", alpha=0.7)
+    ax2.set_ylabel("starts that stay up", color="tab:green")
+    ax2.set_ylim(-0.05, 1.05)
+    axes[1].set_ylabel("survival (s)")
+    axes[2].plot(gen, term("forward_speed"), label="best genome")
+    axes[2].axhline(desired_speed, color="0.5", ls="--", label="d_v")
+    axes[2].set_ylabel("forward speed (m/s)")
+    axes[2].set_xlabel("generation")
+    axes[2].legend()
+    for ax in axes:
+        ax.grid(alpha=0.3)
+    axes[0].set_title("3-D evolution: fitness, survival and speed of the best")
+    return save_figure(fig, path, tight=True)
+
+
 def plot_tradeoff(
     names: Sequence[str], terms: np.ndarray, term_names: Sequence[str], path
 ) -> Path:
