@@ -60,6 +60,7 @@ from cpgevo.errors import ConfigError
 
 N_INPUTS = 2  # tilt pitch, tilt roll (m)
 N_OUTPUTS = 2  # arm pitch, arm roll (q)
+OUTPUTS = ("arms", "ankles", "hips")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -84,6 +85,13 @@ class BalanceConfig:
       roll_joint_sign: the shoulder roll angle (both arms) is
         ``roll_joint_sign * O_1``; -1 moves both arms to the right (-y) for a
         positive O_1 with the +x roll axes of docs/conventions.md.
+      outputs: what the two outputs drive (beyond the paper, whose learner
+        moves the arms only): any of ``"arms"`` (the paper), ``"ankles"``
+        (offsets on both ankle pitches from O_0 and ankle rolls from O_1),
+        ``"hips"`` (hip pitch from O_0, hip roll from O_1), all at once.
+      leg_gain: a leg offset is ``leg_gain * O_k`` rad (``O_k`` spans
+        ``output_range``), signed so that a positive O_k leans the body in
+        the direction of a positive tilt k, as for the arms (:func:`leg_offsets`).
     """
 
     hidden: int = 6
@@ -95,6 +103,8 @@ class BalanceConfig:
     learn_bias: bool = True
     error_sign: tuple[float, float] = (1.0, 1.0)
     roll_joint_sign: float = -1.0
+    outputs: tuple[str, ...] = ("arms",)
+    leg_gain: float = 0.1
 
     def __post_init__(self):
         if int(self.hidden) != self.hidden or self.hidden < 1:
@@ -116,6 +126,18 @@ class BalanceConfig:
             raise ConfigError(
                 f"roll_joint_sign must be +1 or -1, got {self.roll_joint_sign}"
             )
+        bad = [o for o in self.outputs if o not in OUTPUTS]
+        if bad or not self.outputs or len(set(self.outputs)) != len(self.outputs):
+            raise ConfigError(
+                f"learner outputs must be distinct names from {', '.join(OUTPUTS)}, "
+                f"got {','.join(self.outputs) or 'none'}"
+            )
+        if not (math.isfinite(self.leg_gain) and self.leg_gain >= 0):
+            raise ConfigError(f"leg_gain must be finite and >= 0, got {self.leg_gain}")
+
+    @property
+    def legs(self) -> bool:
+        return any(o in ("ankles", "hips") for o in self.outputs)
 
     def replace(self, **changes) -> BalanceConfig:
         return dataclasses.replace(self, **changes)
@@ -246,9 +268,38 @@ def arm_targets(out: jax.Array, config: BalanceConfig) -> jax.Array:
     return jnp.stack([pitch, roll, pitch, roll])
 
 
+# Leg joints (per leg, gait.LEG_JOINT_NAMES order) each output drives, and
+# the sign that makes a positive output lean the body toward a positive tilt.
+# With the foot (or, for the hips, the legs) held, a joint turning by +d about
+# its axis a turns the body by -d about a; the tilt axes are +y (pitch) and
+# +x (roll), the pitch joints turn about -y, the roll joints about +x
+# (docs/conventions.md): pitch joints get +O_0, roll joints -O_1.
+_LEG_REACH = {
+    "ankles": ((4, 0, 1.0), (5, 1, -1.0)),
+    "hips": ((2, 0, 1.0), (1, 1, -1.0)),
+}
+
+
+def leg_offsets(out: jax.Array, config: BalanceConfig) -> jax.Array:
+    """Network outputs O [2] to leg offsets [12] in rad (both legs alike),
+    for the ``outputs`` the config names (zeros for the arms alone)."""
+    per_leg = jnp.zeros(6, jnp.float32)
+    for name in config.outputs:
+        for joint, k, sign in _LEG_REACH.get(name, ()):
+            per_leg = per_leg.at[joint].add(sign * config.leg_gain * out[k])
+    return jnp.concatenate([per_leg, per_leg])
+
+
 def policy(params: BalanceParams, tilt: jax.Array, config: BalanceConfig) -> jax.Array:
-    """Tilt [2] (pitch, roll) in rad to shoulder targets [4] in rad."""
-    return arm_targets(outputs(params, tilt, config), config)
+    """Tilt [2] (pitch, roll) in rad to shoulder targets [4] in rad, and with
+    leg outputs also the leg offsets: then ``[16]`` (arms, then 12 legs)."""
+    out = outputs(params, tilt, config)
+    arms = arm_targets(out, config)
+    if "arms" not in config.outputs:
+        arms = jnp.zeros_like(arms)
+    if not config.legs:
+        return arms
+    return jnp.concatenate([arms, leg_offsets(out, config)])
 
 
 def error(tilt: jax.Array, config: BalanceConfig) -> jax.Array:

@@ -46,7 +46,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cpgevo import balance, genome, humanoid, sharding, stability
+from cpgevo import balance, feedback, genome, humanoid, oscillator, sharding, stability
 from cpgevo.errors import ConfigError, CpgevoError, MissingPathError
 from cpgevo.oscillator import CONTROL_PERIOD_S
 
@@ -340,6 +340,16 @@ def run_balance(
     if not eta >= 0:
         raise ConfigError(f"learning_rate must be >= 0, got {eta}")
     genes_arr, source = load_genes(genes, run_dir)
+    ecfg = humanoid.default_config() if env_config is None else env_config
+    # Feedback that makes the oscillator blow up: one line, before any MJX.
+    W, _ = genome.decode(jnp.asarray(genes_arr))
+    feedback.check_finite(
+        ecfg.feedback,
+        W,
+        humanoid.load_robot(ecfg.model_path),
+        ecfg.reading,
+        oscillator.default_params(),
+    )
     out = Path(out_dir)
     try:
         out.mkdir(parents=True, exist_ok=True)
@@ -364,6 +374,9 @@ def run_balance(
             k: list(v) if isinstance(v, tuple) else v
             for k, v in dataclasses.asdict(bcfg).items()
         },
+        "learner_outputs": list(bcfg.outputs),
+        "feedback": ecfg.feedback.describe(),
+        "init_noise_rad": ecfg.init_noise,
         "conditions": {},
         "figures": [],
     }
@@ -431,7 +444,10 @@ def format_summary(summary: dict) -> str:
     lines = [
         f"genes: {summary['genes']}, {summary['seconds']:.1f} s simulated, "
         f"{summary['robots_per_condition']} robot(s) per condition, "
-        f"{summary['wall_s']} s wall"
+        f"{summary['wall_s']} s wall",
+        f"learner outputs: {','.join(summary.get('learner_outputs', ['arms']))}; "
+        f"feedback: {summary.get('feedback', 'none')}; start noise "
+        f"{summary.get('init_noise_rad', 0.0):g} rad",
     ]
     for cond, c in summary["conditions"].items():
         for i, r in enumerate(c["robots"]):

@@ -550,6 +550,29 @@ def _add_balance(sub):
     p.add_argument(
         "--no-baseline", action="store_true", help="skip the frozen-network runs"
     )
+    p.add_argument(
+        "--feedback",
+        metavar="SPEC",
+        help="sensory feedback into the oscillator (beyond the paper): "
+        "SIGNAL:JOINT:GAIN,... with signals roll, roll_rate (into hip_roll), "
+        "pitch, pitch_rate (into hip_pitch) and gains >= 0, e.g. "
+        "roll:hip_roll:0.5,pitch_rate:hip_pitch:0.1; the signs are the "
+        "corrective ones (cpgevo/feedback.py) (default: none, the paper)",
+    )
+    p.add_argument(
+        "--learner-outputs",
+        metavar="LIST",
+        default="arms",
+        help="what the learner's two outputs drive: arms (the paper), ankles, "
+        "hips, comma-separated (default: arms)",
+    )
+    p.add_argument(
+        "--init-noise",
+        type=float,
+        default=0.0,
+        metavar="RAD",
+        help="joint noise (rad) of each start and reset (default: 0)",
+    )
     p.add_argument("--no-video", action="store_true", help="do not render a video")
 
 
@@ -562,8 +585,12 @@ def _cmd_balance(args):
         raise ConfigError(f"--robots must be >= 1, got {args.robots}")
     if args.genes:
         load_genes_file(args.genes)  # the same checks as walk, before MJX loads
-    from cpgevo import balance_run
+    from cpgevo import balance, balance_run, feedback, humanoid
 
+    fb = feedback.parse(args.feedback)
+    outputs = tuple(o.strip() for o in args.learner_outputs.split(",") if o.strip())
+    bcfg = balance.default_config().replace(outputs=outputs)
+    env_cfg = humanoid.default_config().replace(feedback=fb, init_noise=args.init_noise)
     summary = balance_run.run_balance(
         args.out,
         genes=args.genes,
@@ -573,6 +600,8 @@ def _cmd_balance(args):
         seed=args.seed,
         baseline=not args.no_baseline,
         video=not args.no_video,
+        env_config=env_cfg,
+        balance_config=bcfg,
         progress=True,
     )
     print(balance_run.format_summary(summary))

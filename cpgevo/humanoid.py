@@ -43,7 +43,7 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
-from cpgevo import gait, genome, oscillator
+from cpgevo import feedback, gait, genome, oscillator
 from cpgevo.controller import Controller
 from cpgevo.errors import ConfigError
 from cpgevo.robot import MIN_SOLE_GAP, Robot, foot_geometry, load_robot
@@ -75,6 +75,8 @@ class HumanoidConfig:
         joint angles at each reset, drawn from the state's key; 0 for a
         deterministic start. Above 0, every step also computes the fresh
         standing pose (one ``mjx.forward``) for the branch-free fall reset.
+      feedback: sensory feedback into the oscillator's tonic input
+        (``cpgevo.feedback``, beyond the paper); none by default.
     """
 
     model_path: str | None = None
@@ -88,6 +90,7 @@ class HumanoidConfig:
     init_noise: float = 0.0
     reading: str = gait.DEFAULT_READING
     foot_clearance: float = MIN_SOLE_GAP
+    feedback: feedback.FeedbackConfig = feedback.FeedbackConfig()
 
     def __post_init__(self):
         ratio = oscillator.CONTROL_PERIOD_S / self.timestep if self.timestep > 0 else 0
@@ -236,7 +239,15 @@ class HumanoidEnv:
         self.mj_model = self.make_mj_model(self.config, self.robot)
         self.mjx_model = _uncommitted(mjx.put_model(self.mj_model, impl="jax"))
         self.feet = foot_geometry(self.robot, self.config.foot_clearance)
+        fb = self.config.feedback
+        self._feedback = (
+            jnp.asarray(feedback.matrix(fb, self.robot, self.config.reading))
+            if fb.on
+            else None
+        )
         r = self.robot
+        self._leg_lo = jnp.asarray(r.leg_range[:, 0], jnp.float32)
+        self._leg_hi = jnp.asarray(r.leg_range[:, 1], jnp.float32)
         self._leg_act = jnp.asarray(r.leg_actuator)
         self._arm_act = jnp.asarray(r.arm_actuator)
         self._arm_lo = jnp.asarray(r.arm_range[:, 0], jnp.float32)
@@ -340,16 +351,30 @@ class HumanoidEnv:
     def targets(self, state: HumanoidState, arm_action: jax.Array):
         """One control cycle of the oscillator and the servo targets.
 
+        ``arm_action`` is ``[4]`` shoulder targets, or ``[16]``: those and 12
+        leg offsets (rad, ``LEG_JOINT_NAMES`` order) added to the gait's
+        targets (the balance learner's reach, ``balance.BalanceConfig``). With
+        ``config.feedback`` the oscillator's tonic input gets the feedback of
+        the IMU's current reading (``cpgevo.feedback``).
+
         Returns:
-          ``(osc_state, ctrl[nu])``: leg targets from Eqs. (4)-(6), arm targets
-          ``arm_action`` clipped to the shoulder ranges.
+          ``(osc_state, ctrl[nu])``: leg targets from Eqs. (4)-(6) (plus any
+          offsets, within the joint ranges), arm targets clipped to the
+          shoulder ranges.
         """
-        legs = Controller(osc=self.osc_params, reading=self.config.reading,
+        osc_params = self.osc_params
+        if self._feedback is not None:
+            tilt, gyro = self.sensors(state.data)
+            u = self._feedback @ feedback.signals(tilt, gyro)
+            osc_params = osc_params.replace(tonic=osc_params.tonic + u)
+        legs = Controller(osc=osc_params, reading=self.config.reading,
                           feet=self.feet)  # fmt: skip
         osc, _, q_leg = legs.step(state.W, state.mu, state.osc)
-        arms = jnp.clip(
-            jnp.asarray(arm_action, jnp.float32), self._arm_lo, self._arm_hi
-        )
+        action = jnp.asarray(arm_action, jnp.float32)
+        if action.shape == (16,):
+            q_leg = jnp.clip(q_leg + action[4:], self._leg_lo, self._leg_hi)
+            action = action[:4]
+        arms = jnp.clip(action, self._arm_lo, self._arm_hi)
         ctrl = jnp.zeros(self.mj_model.nu, jnp.float32)
         ctrl = ctrl.at[self._leg_act].set(q_leg).at[self._arm_act].set(arms)
         return osc, ctrl
@@ -381,9 +406,10 @@ class HumanoidEnv:
           ``reset_on_fall``) the robot, its oscillator and
           ``time_since_reset`` start again standing.
         """
-        if jnp.shape(arm_action) != (4,):
+        if jnp.shape(arm_action) not in ((4,), (16,)):
             raise ConfigError(
-                f"arm_action must have shape [4], got {jnp.shape(arm_action)}"
+                "arm_action must have shape [4] (arms) or [16] (arms and leg "
+                f"offsets), got {jnp.shape(arm_action)}"
             )
         osc, ctrl = self.targets(state, arm_action)
         data = self.physics(state.data, ctrl)

@@ -306,7 +306,9 @@ def test_3d_run_on_one_and_four_devices(tmp_path):
     """7 genomes and k = 4 children split over 4 forced devices: the same run.
     The MuJoCo C walks are gathered into one host call (each row is computed
     alone, in float64); the JAX scoring around them is partitioned and may
-    round a float32 sum differently (measured: 3.5e-8 in a fitness of 0.038)."""
+    round a float32 sum differently (measured: 3.5e-8 in a fitness of 0.038).
+    A walk's physics is chaotic, so over longer horizons an ulp can grow into a
+    different walk: the tiny horizon keeps this a test of the plumbing."""
     cache = jax.config.jax_compilation_cache_dir or ""
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
     env["JAX_PLATFORMS"] = "cpu"
@@ -322,5 +324,8 @@ def test_3d_run_on_one_and_four_devices(tmp_path):
         out[n] = json.loads(line[len("RESULT ") :])
     assert (out[1]["devices"], out[4]["devices"]) == (1, 4)
     np.testing.assert_allclose(out[1]["initial"], out[4]["initial"], rtol=1e-6)
-    assert out[1]["genes"] == out[4]["genes"]
+    # The SSGA's mutation rounds a fused multiply-add apart in the partitioned
+    # program (a few genes one ulp apart, as for the planar runs:
+    # test_sharding.py, docs/scaling.md).
+    np.testing.assert_allclose(out[1]["genes"], out[4]["genes"], rtol=0, atol=1e-6)
     assert out[1]["fitness"] == pytest.approx(out[4]["fitness"], rel=1e-6)
