@@ -21,7 +21,7 @@ from cpgevo import balance_compare as bc
 from cpgevo import feedback, jaxcache
 
 ROOT = Path(__file__).resolve().parents[1]
-DEFAULT_FEEDBACK = "roll:hip_roll:0.5,roll_rate:hip_roll:0.05,pitch:hip_pitch:0.5"
+DEFAULT_FEEDBACK = "roll:hip_roll:1"  # chosen from the sweep in docs/balance.md
 
 
 def main(argv=None) -> int:

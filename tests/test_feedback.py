@@ -174,3 +174,24 @@ def test_balance_help_documents_the_options(capsys):
     text = capsys.readouterr().out
     for flag in ("--feedback", "--learner-outputs", "--init-noise"):
         assert flag in text
+
+
+def test_comparison_statistics_and_table():
+    from cpgevo import balance_compare as bc
+
+    def row(falls, last, dist, stretch, slope=0.4):
+        return {
+            "falls": falls, "last_fall_s": last, "seconds": 60.0,
+            "last_stretch_distance_m": dist, "last_stretch_s": stretch,
+            "steady_tilt_abs_mean": [0.1, 0.05],
+            "poincare": {"pitch": {"slope": slope, "stable": abs(slope) < 1}},
+        }  # fmt: skip
+
+    rows = [row(3, 12.0, 3.0, 48.0), row(0, 0.0, 6.0, 60.0), row(9, 40.0, 1.0, 20.0)]
+    s = bc.setting_stats(rows)
+    assert (s["falls_min"], s["falls_max"], s["never_fell"]) == (0, 9, 1)
+    # Stopped falling before 21 s and then walked >= 0.05 m/s: the first two.
+    assert s["learned_and_walk"] == 2
+    assert s["last_fall_median_s"] == 12.0 and s["poincare_stable"] == "3 of 3"
+    text = bc.table({"gait": {"frozen": s}})
+    assert "the paper (Section V.B)" in text and "| frozen | 4.0 (0-9) | 1 |" in text

@@ -432,9 +432,10 @@ def test_real_write_failure_is_one_line_and_resumable(reference, tmp_path):
     cfg.write_text(TINY_TOML.replace("log_every = 4", f"log_every = {TOTAL}"))
     # The compile cache is read but never written under the limit (an entry
     # cut at LIMIT would poison it): nothing is big enough to be stored.
-    # LIMIT lets config.json (about 1.0 KiB) through and stops the first
-    # checkpoint (orbax's _METADATA alone is about 1.3 KiB).
-    limit = 1152
+    # LIMIT lets config.json (1244 bytes with the [physics] section) through
+    # and stops the first checkpoint (orbax's _METADATA alone is 1319 bytes,
+    # its smallest data file 1296).
+    limit = 1264
     cache = Path(
         os.environ.get("CPGEVO_JAX_CACHE", Path.home() / ".cache" / "cpgevo" / "jax")
     )
