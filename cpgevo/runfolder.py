@@ -325,9 +325,13 @@ def check_resume_config(
             f"state layout {record.get('layout_version')}; this cpgevo "
             f"{cpgevo.__version__} reads layout {checkpoint.LAYOUT_VERSION}"
         )
+    try:  # a section the run's cpgevo did not have yet takes its default
+        stored = config.to_dict(config.from_dict(record["config"]))
+    except ConfigError:
+        stored = record["config"]
     changes = [
         c
-        for c in config.diff(record["config"], config.to_dict(new_cfg))
+        for c in config.diff(stored, config.to_dict(new_cfg))
         if c[0] not in config.FREE_CHANGES
     ]
     refused = [c for c in changes if c[0] not in allow]

@@ -219,6 +219,34 @@ def test_3d_sweep(tmp_path):
     assert summary["term_names"] == list(physics.TERM_NAMES)
 
 
+def test_a_run_from_before_physics_resumes(tmp_path, planar_run):
+    """A config.json without a [physics] section (written before it existed)
+    is a planar run and resumes as one."""
+    import shutil
+
+    old = tmp_path / "old"
+    shutil.copytree(planar_run, old)
+    record = json.loads((old / "config.json").read_text())
+    del record["config"]["physics"]
+    (old / "config.json").write_text(json.dumps(record))
+    r = evolution.resume(old, generations=6, **quiet())
+    assert r.status == "finished" and r.generation == 6
+
+
+def test_presets_and_experiment_configs_load():
+    q3 = config.preset("quick3d")
+    assert q3.physics.three_d and q3.term_names == physics.TERM_NAMES
+    for name in ("paper", "quick", "fast"):
+        assert not config.preset(name).physics.three_d
+    root = Path(__file__).resolve().parents[1] / "experiments"
+    for path in sorted(root.glob("*.toml")):
+        if "sweep" in path.read_text():
+            config.load_sweep(path)
+        else:
+            config.load(path)
+    assert config.load(root / "evolve_3d.toml").physics.three_d
+
+
 # -- bad input ----------------------------------------------------------------------
 
 
