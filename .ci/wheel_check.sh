@@ -52,13 +52,29 @@ chunk = 5
 checkpoint_every = 10
 log_every = 5
 EOF
+cat >tiny3d.toml <<'EOF'
+preset = "quick3d"
+[evolution]
+population = 4
+generations = 2
+children = 2
+[run]
+chunk = 1
+checkpoint_every = 1
+[physics]
+seconds = 1.5
+starts = 2
+EOF
 set -x
 "$CPGEVO" walk --paper --out "$TMP/walk"
 "$CPGEVO" evolve --config tiny.toml --out "$TMP/evolve" --no-progress
 "$CPGEVO" resume "$TMP/evolve" --generations 20 --no-progress
 "$CPGEVO" show "$TMP/evolve"
+"$CPGEVO" evolve --config tiny3d.toml --init-from "$TMP/evolve" \
+  --out "$TMP/evolve3d" --no-progress
 "$CPGEVO" balance --seconds 0.5 --robots 1 --no-video --no-baseline \
   --out "$TMP/balance"
 set +x
 test -s "$TMP/evolve/best.json" && test -s "$TMP/balance/summary.json"
+test -s "$TMP/evolve3d/walk_check.json"
 echo "wheel check: passed in $((SECONDS - start)) s"
