@@ -68,6 +68,7 @@ from cpgevo import (
     fitness,
     genome,
     multihost,
+    physics,
     runfolder,
     sharding,
     ssga,
@@ -422,6 +423,7 @@ def evolve(
     run_dir = Path(run_dir)
     config.validate(cfg)
     sharding.resolve_devices(cfg.run.devices)  # a ConfigError before any file
+    physics.check_processes(cfg.physics, multihost.count())
     multihost.on_primary(check_memory, cfg)
     multihost.check_same("configs", config.to_dict(cfg))
     seed_genes, seed_record = None, None
@@ -472,6 +474,7 @@ def run_sweep(
     for r in sweep.runs:
         config.validate_fitness_params(r.fitness_params, f"sweep.runs.{r.name}")
     sharding.resolve_devices(sweep.base.run.devices)
+    physics.check_processes(sweep.base.physics, multihost.count())
     multihost.on_primary(check_memory, sweep.base, len(sweep.runs))
     record = runfolder.config_record(
         "sweep", sweep.base, {"runs": [runfolder.sweep_run_dict(r) for r in sweep.runs]}
@@ -560,6 +563,7 @@ def resume(
         if devices is not None:
             new = config.with_overrides(new, **{"run.devices": devices})
         sharding.resolve_devices(new.run.devices)
+        physics.check_processes(new.physics, multihost.count())
         # Another machine may have less memory than the one that started it.
         check_memory(new, len(record["runs"]) if record["kind"] == "sweep" else 1)
         return record, stored, new, allow

@@ -70,7 +70,7 @@ from cpgevo import fitness, humanoid, walker2d
 from cpgevo.controller import Controller
 from cpgevo.errors import ConfigError
 from cpgevo.oscillator import CONTROL_PERIOD_S
-from cpgevo.physics import TERM_NAMES, PhysicsConfig
+from cpgevo.physics import TERM_NAMES, PhysicsConfig, resolve_impl
 
 DT = CONTROL_PERIOD_S
 SUPPORT_SWITCH_HEIGHT = 0.003  # m: support passes when its sole rises this much
@@ -80,13 +80,6 @@ _START_STREAM = 0x3D57A27  # folded into the run's seed for the K starts
 OBS = ("x", "y", "z", "vx", "upright", "com_x", "com_y", "com_z",
        "lx", "ly", "lz", "rx", "ry", "rz")  # fmt: skip
 N_OBS = len(OBS)
-
-
-def resolve_impl(impl: str) -> str:
-    """``"auto"`` -> ``"c"`` on a CPU backend, ``"jax"`` otherwise."""
-    if impl == "auto":
-        return "c" if jax.default_backend() == "cpu" else "jax"
-    return impl
 
 
 def env_config(fitness_config: fitness.FitnessConfig) -> humanoid.HumanoidConfig:

@@ -97,3 +97,26 @@ class PhysicsConfig:
 def term_names(physics: PhysicsConfig | None) -> tuple[str, ...]:
     """The names of a run's fitness terms (6 planar, 9 in 3-D)."""
     return TERM_NAMES if physics is not None and physics.three_d else fitness.TERM_NAMES
+
+
+def resolve_impl(impl: str) -> str:
+    """``"auto"`` -> ``"c"`` on a CPU backend, ``"jax"`` otherwise."""
+    if impl == "auto":
+        import jax
+
+        return "c" if jax.default_backend() == "cpu" else "jax"
+    return impl
+
+
+def check_processes(physics: PhysicsConfig | None, n_processes: int) -> None:
+    """MuJoCo C runs in one host call of one process: with several processes
+    (``jax.distributed``) a 3-D run needs ``impl = "jax"`` (untested beyond
+    one process otherwise). Raises ``ConfigError`` before anything is written."""
+    if physics is None or not physics.three_d or n_processes <= 1:
+        return
+    if resolve_impl(physics.impl) == "c":
+        raise ConfigError(
+            'physics.impl = "c" (MuJoCo C, the CPU default) runs in one host call '
+            f"and is not supported across {n_processes} processes; set "
+            '[physics] impl = "jax" (MJX)'
+        )

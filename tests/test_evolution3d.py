@@ -357,3 +357,12 @@ def test_3d_run_on_one_and_four_devices(tmp_path):
     # test_sharding.py, docs/scaling.md).
     np.testing.assert_allclose(out[1]["genes"], out[4]["genes"], rtol=0, atol=1e-6)
     assert out[1]["fitness"] == pytest.approx(out[4]["fitness"], rel=1e-6)
+
+
+def test_c_physics_refuses_several_processes():
+    cfg = tiny3d()
+    physics.check_processes(cfg.physics, 1)
+    physics.check_processes(config.preset("quick").physics, 4)  # planar: fine
+    with pytest.raises(ConfigError, match='impl = "jax"'):
+        physics.check_processes(cfg.physics, 2)
+    physics.check_processes(tiny3d(physics={"impl": "jax"}).physics, 2)
