@@ -19,7 +19,7 @@ thread pool) called from inside the jitted program with ``jax.pure_callback``:
 the oscillator and the fitness stay in JAX, the rollout is one host call per
 evaluation (the oscillator is open-loop: its targets do not depend on the
 body). ``"jax"`` is MJX (float32) in the same program, vmapped. ``"auto"``
-picks C on a CPU backend (about 6x faster there, docs/benchmarks.md) and MJX
+picks C on a CPU backend (5-11x faster there, docs/benchmarks.md) and MJX
 on an accelerator. Both use ``humanoid.HumanoidConfig``'s model and options,
 so a gait scored here is what ``humanoid.HumanoidEnv`` and
 ``screen.c_walk`` run.
