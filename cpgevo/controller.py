@@ -72,9 +72,10 @@ class Controller:
 
     def rollout_genes(self, genes: jax.Array, n_steps: int) -> jax.Array:
         """Targets ``q[N, n_steps, 12]`` of ``genes[N, 53]``, one genome at a
-        time (``lax.map``): a genome's targets are then the same to the last
-        bit whatever batch, device split or batch width it comes in (a vmap
-        lets XLA vectorise differently per width, about 1 ulp apart, and a
-        walk in 3-D can turn on 1e-8 rad: docs/decisions.md, "The 3-D
-        fitness")."""
+        time (``lax.map``), so the per-genome code does not depend on how
+        many genomes come together (a vmap lets XLA vectorise differently per
+        width, about 1 ulp apart, and a walk in 3-D can turn on 1e-8 rad).
+        Not a guarantee across programs: measured, a lone genome (N = 1,
+        whose loop XLA unrolls) still differs by an ulp from the same genome
+        among 16 (docs/decisions.md, "Beyond the paper")."""
         return jax.lax.map(lambda g: self.rollout(*self.decode(g), n_steps), genes)

@@ -46,7 +46,7 @@ lucky draw that would otherwise stay in the population forever, and a resumed
 run is the same run. Robustness to starts not seen in evolution is checked
 separately (``refine3d.robustness``, docs/results.md).
 
-3-D measurements (docs/decisions.md, "The 3-D fitness"): support is the lower
+3-D measurements (docs/decisions.md, "Beyond the paper"): support is the lower
 sole, switching when it rises ``SUPPORT_SWITCH_HEIGHT`` above the other; a
 step's length is the forward distance between successive supports; its
 height the swing sole's highest point while the trunk is behind it (Eq. 10);
