@@ -27,6 +27,7 @@ from cpgevo.plots import evolution as plots
 from cpgevo.plots.gait import plot_fig6
 from cpgevo.runfolder import (
     BEST_FILE,
+    CHECK_FILE,
     CHECKPOINTS,
     CONFIG_FILE,
     METRICS_FILE,
@@ -84,14 +85,35 @@ def write_results(
         _write_summary(run_dir, sweep, summary, names, log)
 
 
+def describe_check(c: dict) -> str:
+    """One line of ``fitness3d.check_walk``'s result (``walk_check.json``)."""
+    s, p = c["standing"], c["perturbed"]
+    stand = (
+        f"walks {s['seconds']:g} s at {s['forward_speed']:.3f} m/s"
+        if not s["fell"]
+        else f"falls at {s['first_fall_s']:.2f} s"
+    )
+    speeds = ""
+    if p["stay_up"]:
+        speeds = (
+            f" (speed min {p['speed_up_min']:.3f}, median "
+            f"{p['speed_up_median']:.3f} m/s)"
+        )
+    return (
+        f"MuJoCo C check: from standing {stand}; {p['stay_up']} of {p['starts']} "
+        f"perturbed starts ({p['joint_noise_rad']:g} rad) stay up {p['seconds']:g} s"
+        + speeds
+    )
+
+
 def _check_3d(run_dir: Path, cfg, genes, log) -> None:
     """A 3-D run's best in MuJoCo C beyond its horizon (``walk_check.json``)."""
     from cpgevo import fitness3d
 
     try:
         check = fitness3d.check_walk(genes, cfg.fitness)
-        write_json(run_dir / fitness3d.CHECK_FILE, check)
-        log("cpgevo: " + fitness3d.describe_check(check))
+        write_json(run_dir / CHECK_FILE, check)
+        log("cpgevo: " + describe_check(check))
     except Exception as err:  # a check must not lose a finished run
         log(f"cpgevo: warning: the MuJoCo C check of the best failed: {err}")
 
@@ -191,12 +213,7 @@ def describe(run_dir: str | os.PathLike) -> str:
     else:
         lines.append("progress: no checkpoint yet")
     if record.get("kind") == "sweep":
-        summary = None
-        if (run_dir / SUMMARY_FILE).is_file():
-            try:
-                summary = _summary_lines(read_json(run_dir / SUMMARY_FILE))
-            except _MALFORMED as err:
-                lines.append(_unreadable(run_dir / SUMMARY_FILE, err, rebuild))
+        summary = _read_part(run_dir / SUMMARY_FILE, _summary_lines, lines, rebuild)
         if summary is not None:
             lines += summary
             lines.append(
@@ -206,23 +223,13 @@ def describe(run_dir: str | os.PathLike) -> str:
             for r in record.get("runs", []):
                 lines.append(f"  {r['name']}: {run_dir / 'runs' / r['name']}")
         return "\n".join(lines)
-    best = None
-    if (run_dir / BEST_FILE).is_file():
-        try:
-            best = _best_line(read_json(run_dir / BEST_FILE))
-        except _MALFORMED as err:
-            lines.append(_unreadable(run_dir / BEST_FILE, err, rebuild))
+    best = _read_part(run_dir / BEST_FILE, _best_line, lines, rebuild)
     if best is not None:
         lines.append(best)
         lines.append(f"best genome: {run_dir / BEST_FILE}")
-        check = run_dir / "walk_check.json"  # fitness3d.CHECK_FILE (3-D runs)
-        if check.is_file():
-            try:
-                from cpgevo import fitness3d
-
-                lines.append(fitness3d.describe_check(read_json(check)))
-            except (*_MALFORMED, KeyError, TypeError) as err:
-                lines.append(f"{check}: unreadable ({err})")
+        check = _read_part(run_dir / CHECK_FILE, describe_check, lines, rebuild)
+        if check is not None:
+            lines.append(check)
     else:
         rows = read_metrics(run_dir / METRICS_FILE)
         if rows:
@@ -267,6 +274,18 @@ def _summary_lines(summary: Any) -> list[str]:
         terms = ", ".join(f"{k} {float(v):.4g}" for k, v in r["terms"].items())
         lines.append(f"  {r['name']}: best {float(r['fitness']):.6g} ({terms})")
     return lines
+
+
+def _read_part(path: Path, parse, lines: list[str], rebuild: str):
+    """``parse(json of path)``, None if the file is missing; a malformed one
+    adds a line to ``lines`` saying how to rebuild it and gives None."""
+    if not path.is_file():
+        return None
+    try:
+        return parse(read_json(path))
+    except _MALFORMED as err:
+        lines.append(_unreadable(path, err, rebuild))
+        return None
 
 
 def _unreadable(path: Path, err: BaseException, rebuild: str) -> str:

@@ -49,6 +49,7 @@ import numpy as np
 from cpgevo import balance, feedback, genome, humanoid, oscillator, sharding, stability
 from cpgevo.errors import ConfigError, CpgevoError, MissingPathError
 from cpgevo.oscillator import CONTROL_PERIOD_S
+from cpgevo.robot import load_robot
 
 DT = CONTROL_PERIOD_S
 CHUNK_S = 5.0  # one compiled scan of this length, run back to back
@@ -346,7 +347,7 @@ def run_balance(
     feedback.check_finite(
         ecfg.feedback,
         W,
-        humanoid.load_robot(ecfg.model_path),
+        load_robot(ecfg.model_path),
         ecfg.reading,
         oscillator.default_params(),
     )

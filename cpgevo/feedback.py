@@ -188,9 +188,8 @@ def check_finite(config: FeedbackConfig, W, robot, reading_name: str, osc) -> No
     for sign in (1.0, -1.0):
         s = sign * jnp.asarray([SIGNAL_BOUND[n] for n in SIGNALS], jnp.float32)
         p = osc.replace(tonic=osc.tonic + g @ s)
-        xs = oscillator.simulate(W, p, 1000)
-        x = np.asarray(xs[0] if isinstance(xs, tuple) else xs)
-        if not np.all(np.isfinite(x)):
+        ys, _ = oscillator.simulate(W, p, 1000)
+        if not np.all(np.isfinite(np.asarray(ys))):
             raise ConfigError(
                 f"feedback {config.describe()}: the oscillator becomes non-finite "
                 "under the signals of a fall; lower the gains"

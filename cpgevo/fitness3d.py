@@ -434,8 +434,6 @@ def walk_metrics(genes, physics: PhysicsConfig, fconfig=None, params=None,
 
 # -- the check of a result ---------------------------------------------------------
 
-CHECK_FILE = "walk_check.json"
-
 
 def check_walk(
     genes,
@@ -483,24 +481,3 @@ def check_walk(
             "speed_up_median": float(np.median(speed[up])) if up.any() else None,
         },
     }
-
-
-def describe_check(c: dict) -> str:
-    """One line of :func:`check_walk`'s result."""
-    s, p = c["standing"], c["perturbed"]
-    stand = (
-        f"walks {s['seconds']:g} s at {s['forward_speed']:.3f} m/s"
-        if not s["fell"]
-        else f"falls at {s['first_fall_s']:.2f} s"
-    )
-    speeds = ""
-    if p["stay_up"]:
-        speeds = (
-            f" (speed min {p['speed_up_min']:.3f}, median "
-            f"{p['speed_up_median']:.3f} m/s)"
-        )
-    return (
-        f"MuJoCo C check: from standing {stand}; {p['stay_up']} of {p['starts']} "
-        f"perturbed starts ({p['joint_noise_rad']:g} rad) stay up {p['seconds']:g} s"
-        + speeds
-    )

@@ -43,6 +43,7 @@ METRICS_FILE = "metrics.jsonl"
 STATUS_FILE = "status.json"
 BEST_FILE = "best.json"
 SUMMARY_FILE = "summary.json"
+CHECK_FILE = "walk_check.json"  # a 3-D run's MuJoCo C check of its best
 CHECKPOINTS = "checkpoints"
 
 

@@ -172,7 +172,7 @@ def test_3d_run_is_seeded_and_records_it(run3d, planar_run):
     assert list(best["terms"]) == list(physics.TERM_NAMES)
     assert 0.0 < best["terms"]["survival_s"] <= 0.3 + 1e-6
     # The best is checked in MuJoCo C beyond the horizon, and `show` says so.
-    check = json.loads((run3d / fitness3d.CHECK_FILE).read_text())
+    check = json.loads((run3d / runfolder.CHECK_FILE).read_text())
     assert check["perturbed"]["starts"] == 32
     assert len(check["perturbed"]["first_fall_s"]) == 32
     text = artifacts.describe(run3d)
@@ -366,3 +366,14 @@ def test_c_physics_refuses_several_processes():
     with pytest.raises(ConfigError, match='impl = "jax"'):
         physics.check_processes(cfg.physics, 2)
     physics.check_processes(tiny3d(physics={"impl": "jax"}).physics, 2)
+
+
+def test_show_reports_a_corrupt_walk_check(tmp_path, run3d):
+    import shutil
+
+    run = tmp_path / "run"
+    shutil.copytree(run3d, run)
+    (run / runfolder.CHECK_FILE).write_text("{not json")
+    text = artifacts.describe(run)
+    assert "walk_check.json is unreadable" in text and "cpgevo resume" in text
+    assert "best genome:" in text
