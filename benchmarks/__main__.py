@@ -9,7 +9,8 @@ fatal; XLA flags stay per process):
   a numpy/Python SSGA (a smaller population than its default);
 - ``benchmarks.humanoid``: the MJX environment against MuJoCo C;
 - ``benchmarks.evaluator3d``: the 3-D evaluator (MuJoCo C through a host
-  call, and MJX) against ``mujoco.rollout`` at 1, 16, 64, 256 robots;
+  call, open and closed loop, and MJX) against ``mujoco.rollout`` at 1, 16
+  and 128 robots (a quick3d generation: 16 children x 8 starts);
 - ``benchmarks.scaling``: throughput against N and against the device count,
   with the FLOPs roofline, and ``docs/scaling_curves.png``;
 - the GPU section: the scaling and population benchmarks again with
@@ -65,7 +66,7 @@ acc = h.accuracy(100)
 md = h.to_markdown(rows, acc, h.humanoid.default_config())
 print("RESULT " + json.dumps({"rows": rows, "accuracy": acc, "markdown": md}))
 """
-EVALUATOR3D_ARGS = ["--batches", "1", "16", "64", "256", "--steps", "100"]
+EVALUATOR3D_ARGS = ["--batches", "1", "16", "128", "--steps", "100"]
 SCALING = """
 import json, sys
 from benchmarks import scaling
@@ -208,6 +209,14 @@ def summary_table(results: dict) -> list[str]:
             f"| mujoco.rollout {row['rollout']:,.0f} "
             f"| {row['evaluator_c'] / row['rollout']:.2f}x |"
         )
+    for row in ev3.get("result", {}).get("rows", []):
+        if "closed_loop_c" in row:
+            out.append(
+                f"| 3-D evaluator, closed loop (feedback, MuJoCo C), {row['batch']} "
+                f"robots | {row['closed_loop_c']:,.0f} control steps/s "
+                f"| mujoco.rollout {row['rollout']:,.0f} "
+                f"| {row['closed_loop_c'] / row['rollout']:.2f}x |"
+            )
     sc = results.get("scaling", {})
     if "result" in sc:
         r = sc["result"]

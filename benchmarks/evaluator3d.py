@@ -11,9 +11,10 @@ warm-up:
 * ``evaluator C``: the whole jitted 3-D evaluator with ``impl = "c"``
   (oscillator and servo targets in JAX, one ``jax.pure_callback`` running
   ``mujoco.rollout`` over the batch, the fitness scored in JAX);
-* ``callback/step``: the alternative a closed-loop controller needs, one
-  ``pure_callback`` per control step inside a jitted ``lax.scan`` (state in
-  and out of MuJoCo C every 0.01 s), controls given;
+* ``closed loop C``: the evaluator with sensory feedback
+  (``physics.feedback``, an evolved roll gain): the closed loop of
+  ``cpgevo.walk3d``, one host call per control step (MuJoCo C stepped a
+  cycle at a time, its float64 state in and out of JAX as raw bits);
 * ``evaluator MJX``: the evaluator with ``impl = "jax"`` (MJX, float32),
   the GPU path, fewer repeats.
 
@@ -41,42 +42,18 @@ import numpy as np  # noqa: E402
 from mujoco import rollout as mj_rollout  # noqa: E402
 
 from benchmarks.humanoid import _median_time as _median  # noqa: E402
-from cpgevo import fitness, fitness3d, oscillator, physics, screen  # noqa: E402
+from cpgevo import fitness, fitness3d, oscillator, physics, screen, walk3d  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 FIXTURE = ROOT / "tests" / "fixtures" / "walking_genome_3d.json"
-
-
-def _per_step_callback(cphys: fitness3d.CPhysics):
-    """A jitted ``(state0[B, ns], ctrl[T, B, nu]) -> state[B, ns]``: one host
-    call per control step (``mujoco.rollout`` of ``n_substeps`` steps)."""
-    m, n_sub = cphys.model, cphys.env.config.n_substeps
-    pool = mj_rollout.Rollout(nthread=cphys.threads)
-    datas = [mujoco.MjData(m) for _ in range(cphys.threads)]
-
-    def host(state, ctrl):
-        state = np.asarray(state, np.float64)
-        ctrl = np.repeat(np.asarray(ctrl, np.float64)[:, None], n_sub, axis=1)
-        out, _ = pool.rollout(m, datas, state, ctrl)
-        return out[:, -1].astype(np.float32)
-
-    def run(state0, ctrls):
-        def body(s, u):
-            shape = jax.ShapeDtypeStruct(s.shape, jnp.float32)
-            s = jax.pure_callback(host, shape, s, u, vmap_method="broadcast_all")
-            return s, None
-
-        return jax.lax.scan(body, state0, ctrls)[0]
-
-    return jax.jit(run), pool
 
 
 def measure(batches=(1, 16, 64, 256), n_steps=100, repeats=3, mjx=True) -> dict:
     genes = np.asarray(json.loads(FIXTURE.read_text())["genes"], np.float32)
     fc = fitness.default_config()
     ec = fitness3d.env_config(fc)
-    env = fitness3d._env(ec)
-    cphys = fitness3d.c_physics(ec)
+    env = walk3d.env(ec)
+    cphys = walk3d.c_physics(ec)
     m, n_sub = cphys.model, ec.n_substeps
     targets1 = screen.servo_targets(env, genes[None], n_steps)[0]
     params, osc = fitness.default_params(), oscillator.default_params()
@@ -109,16 +86,18 @@ def measure(batches=(1, 16, 64, 256), n_steps=100, repeats=3, mjx=True) -> dict:
             reps = repeats if impl == "c" else 1
             t = _median(lambda c=compiled: c(g), reps)  # noqa: B023
             row[f"evaluator_{impl}"] = b * n_steps / t
-        # One callback per control step.
-        step_fn, pool = _per_step_callback(cphys)
-        s0 = jnp.asarray(state0, jnp.float32)
-        u = jnp.asarray(
-            np.transpose(ctrl[:, n_sub - 1 :: n_sub], (1, 0, 2)), jnp.float32
-        )
-        jax.block_until_ready(step_fn(s0, u))
-        t = _median(lambda: step_fn(s0, u), repeats)  # noqa: B023
-        pool.close()
-        row["callback_per_step"] = b * n_steps / t
+        # The closed loop (feedback on, gain 1 as a gene).
+        ph = physics.PhysicsConfig(kind="mjx", impl="c", seconds=seconds, starts=1,
+                                   feedback="roll:hip_roll:evolve")  # fmt: skip
+        ev = fitness3d.evaluator(ph, 0)
+        fn = jax.jit(lambda x, ev=ev: ev(x, params, fc_short, osc))
+        gf = jnp.concatenate([g, jnp.ones((b, 1), jnp.float32)], axis=1)
+        t0 = time.perf_counter()
+        compiled = fn.lower(gf).compile()
+        row["compile_closed_s"] = time.perf_counter() - t0
+        jax.block_until_ready(compiled(gf))
+        t = _median(lambda c=compiled: c(gf), repeats)  # noqa: B023
+        row["closed_loop_c"] = b * n_steps / t
         row["threads"] = cphys.threads
         rows.append(row)
         print(json.dumps(row), flush=True)
@@ -134,8 +113,8 @@ def markdown(result: dict) -> str:
         "steps/s; ratios against `mujoco.rollout` (physics only, controls given) "
         "at the same batch, measured in the same run.",
         "",
-        "| robots | mujoco.rollout | evaluator C | C / rollout | callback per step "
-        "| per step / rollout |"
+        "| robots | mujoco.rollout | evaluator C | C / rollout | closed loop C "
+        "| closed / rollout |"
         + (" evaluator MJX | MJX / rollout |" if mjx else "")
         + " compile C (s) |"
         + (" compile MJX (s) |" if mjx else ""),
@@ -148,8 +127,8 @@ def markdown(result: dict) -> str:
         base = r["rollout"]
         line = (
             f"| {r['batch']} | {base:,.0f} | {r['evaluator_c']:,.0f} | "
-            f"{r['evaluator_c'] / base:.2f} | {r['callback_per_step']:,.0f} | "
-            f"{r['callback_per_step'] / base:.2f} |"
+            f"{r['evaluator_c'] / base:.2f} | {r['closed_loop_c']:,.0f} | "
+            f"{r['closed_loop_c'] / base:.2f} |"
         )
         if mjx:
             line += f" {r['evaluator_jax']:,.0f} | {r['evaluator_jax'] / base:.3f} |"

@@ -21,7 +21,7 @@ from typing import Any
 import jax.numpy as jnp
 import numpy as np
 
-from cpgevo import checkpoint, fitness, genome, walker2d
+from cpgevo import checkpoint, feedback, fitness, genome, walker2d
 from cpgevo.errors import CheckpointError, MissingPathError
 from cpgevo.plots import evolution as plots
 from cpgevo.plots.gait import plot_fig6
@@ -56,7 +56,8 @@ def write_results(
         fit = one["fitness"]
         b = int(np.argmin(fit))
         genes = one["genes"][b]
-        W, mu = genome.decode(jnp.asarray(genes))
+        gait_genes, fb = feedback.split(genes, m.cfg.physics.feedback_config)
+        W, mu = genome.decode(jnp.asarray(gait_genes))
         best = {
             "generation": int(one["generation"]),
             "fitness": float(fit[b]),
@@ -64,6 +65,7 @@ def write_results(
             "genes": [float(g) for g in genes],
             "W": np.asarray(W).tolist(),
             "mu": np.asarray(mu).tolist(),
+            **_feedback_record(fb, m.cfg.physics.n_feedback_genes),
             "snapshots": [
                 {
                     "generation": int(g),
@@ -75,7 +77,7 @@ def write_results(
         }
         write_json(m.dir / BEST_FILE, best)
         if m.cfg.physics.three_d:
-            _check_3d(m.dir, m.cfg, genes, log)
+            _check_3d(m.dir, m.cfg, gait_genes, fb, log)
         if m.cfg.run.figures:
             _figures(m.dir, m.cfg, one, snaps, log)
         summary.append(
@@ -106,12 +108,20 @@ def describe_check(c: dict) -> str:
     )
 
 
-def _check_3d(run_dir: Path, cfg, genes, log) -> None:
+def _feedback_record(fb, n_evolved: int) -> dict:
+    """best.json's feedback keys: the spec with the evolved gains set (what
+    ``cpgevo balance`` walks with) and how many of the genes follow the 53."""
+    if not fb.terms:
+        return {}
+    return {"feedback": fb.describe(), "feedback_genes": n_evolved}
+
+
+def _check_3d(run_dir: Path, cfg, genes, fb, log) -> None:
     """A 3-D run's best in MuJoCo C beyond its horizon (``walk_check.json``)."""
     from cpgevo import fitness3d
 
     try:
-        check = fitness3d.check_walk(genes, cfg.fitness)
+        check = fitness3d.check_walk(genes, cfg.fitness, fb=fb)
         write_json(run_dir / CHECK_FILE, check)
         log("cpgevo: " + describe_check(check))
     except Exception as err:  # a check must not lose a finished run
@@ -128,7 +138,7 @@ def _figures(run_dir: Path, cfg, one: dict, snaps, log) -> None:
                 rows, run_dir / "fig8_3d.png", cfg.fitness_params.desired_speed
             )
         b = int(np.argmin(one["fitness"]))
-        W, _ = genome.decode(jnp.asarray(one["genes"][b]))
+        W, _ = genome.decode(jnp.asarray(one["genes"][b][: genome.N_GENES]))
         plots.plot_structure(
             np.asarray(W),
             run_dir / "fig7_structure.png",
@@ -142,7 +152,9 @@ def _figures(run_dir: Path, cfg, one: dict, snaps, log) -> None:
         try:
             n_steps = cfg.fitness.warmup_steps + cfg.fitness.n_steps
             trace = walker2d.simulate_walk(
-                jnp.asarray(one["snap_genes"][k]), n_steps=n_steps, osc=cfg.oscillator
+                jnp.asarray(one["snap_genes"][k][: genome.N_GENES]),
+                n_steps=n_steps,
+                osc=cfg.oscillator,
             )
             plot_fig6(trace, run_dir / f"fig6_gen{g}.png", title=f"generation {g}")
         except Exception as err:
@@ -265,6 +277,7 @@ def _best_line(best: Any) -> str:
     return (
         f"best fitness {float(best['fitness']):.6g} at generation "
         f"{int(best['generation'])} ({terms})"
+        + (f"; feedback {best['feedback']}" if best.get("feedback") else "")
     )
 
 

@@ -48,7 +48,9 @@ SETTINGS = (  # (label, run, condition)
 
 def run_gait(out_dir, genes, fb: feedback.FeedbackConfig, seconds=60.0, robots=8,
              init_noise=0.02, seed=0, progress=False) -> dict:  # fmt: skip
-    """The three runs of one gait into ``out_dir/<run>``; their summaries."""
+    """The three runs of one gait into ``out_dir/<run>``; their summaries.
+    ``fb`` is the feedback of the feedback runs only (a gait file's own
+    evolved feedback is not used otherwise: the other settings run without)."""
     out = {}
     for name, (outputs, with_fb) in RUNS.items():
         env_cfg = humanoid.default_config().replace(
@@ -58,7 +60,7 @@ def run_gait(out_dir, genes, fb: feedback.FeedbackConfig, seconds=60.0, robots=8
         out[name] = balance_run.run_balance(
             Path(out_dir) / name, genes=genes, seconds=seconds, robots=robots,
             seed=seed, video=False, env_config=env_cfg, balance_config=bcfg,
-            progress=progress,
+            progress=progress, gait_feedback=False,
         )  # fmt: skip
     return out
 

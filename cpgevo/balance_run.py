@@ -65,19 +65,28 @@ def load_genes(genes=None, run_dir=None) -> tuple[np.ndarray, str]:
         list or ``{"genes": [...]}``), or an array of 53 numbers.
       run_dir: a ``cpgevo evolve`` run folder; its ``best.json``.
     """
+    arr, source, _ = load_gait(genes, run_dir)
+    return arr, source
+
+
+def load_gait(genes=None, run_dir=None) -> tuple[np.ndarray, str, str | None]:
+    """:func:`load_genes` and the feedback spec a ``best.json`` carries (its
+    evolved gains set, ``genome.load_gait``), or None."""
     if run_dir is not None:
         path = Path(run_dir) / "best.json"
         if not path.is_file():
             raise MissingPathError(f"no best.json in run folder {run_dir}")
-        return genome.load_genes(path), str(path)
+        arr, spec = genome.load_gait(path)
+        return arr, str(path), spec
     if genes is None or (isinstance(genes, str) and genes == "paper"):
-        return np.asarray(genome.paper_genome(), np.float32), "paper Table IV"
+        return np.asarray(genome.paper_genome(), np.float32), "paper Table IV", None
     if isinstance(genes, str | os.PathLike):
-        return genome.load_genes(genes), str(genes)
+        arr, spec = genome.load_gait(genes)
+        return arr, str(genes), spec
     arr = np.asarray(genes, np.float32)
     if arr.shape != (genome.N_GENES,) or not np.all(np.isfinite(arr)):
         raise ConfigError(f"genes must be {genome.N_GENES} finite numbers")
-    return arr, "array"
+    return arr, "array", None
 
 
 def simulate(
@@ -303,6 +312,7 @@ def run_balance(
     balance_config: balance.BalanceConfig | None = None,
     progress: bool = False,
     devices: int | None = None,
+    gait_feedback: bool = True,
 ) -> dict:
     """Run the Section V.B experiment and write its outputs into ``out_dir``.
 
@@ -326,6 +336,9 @@ def run_balance(
       progress: print progress to stderr.
       devices: split the robots over this many devices (0/None: all local
         ones; docs/scaling.md).
+      gait_feedback: when ``env_config`` has no feedback and the genes file
+        is the ``best.json`` of a run that evolved feedback gains, walk with
+        that feedback (recorded as ``feedback_source``).
 
     Returns:
       The summary dict written to ``summary.json``.
@@ -340,8 +353,13 @@ def run_balance(
     eta = bcfg.learning_rate if learning_rate is None else float(learning_rate)
     if not eta >= 0:
         raise ConfigError(f"learning_rate must be >= 0, got {eta}")
-    genes_arr, source = load_genes(genes, run_dir)
+    genes_arr, source, gait_fb = load_gait(genes, run_dir)
     ecfg = humanoid.default_config() if env_config is None else env_config
+    fb_source = "given" if ecfg.feedback.terms else "none"
+    if gait_feedback and gait_fb and not ecfg.feedback.terms:
+        # A gait evolved with feedback walks with its own evolved gains.
+        ecfg = ecfg.replace(feedback=feedback.parse(gait_fb))
+        fb_source = f"evolved with the gait ({source})"
     # Feedback that makes the oscillator blow up: one line, before any MJX.
     W, _ = genome.decode(jnp.asarray(genes_arr))
     feedback.check_finite(
@@ -362,7 +380,7 @@ def run_balance(
         [np.full(robots, eta if c == "learn" else 0.0) for c in conditions]
     )
     tr = simulate(
-        genes_arr, seconds, rates, seed, env_config, bcfg, progress,
+        genes_arr, seconds, rates, seed, ecfg, bcfg, progress,
         n_networks=robots, devices=devices,
     )  # fmt: skip
     summary = {
@@ -377,6 +395,7 @@ def run_balance(
         },
         "learner_outputs": list(bcfg.outputs),
         "feedback": ecfg.feedback.describe(),
+        "feedback_source": fb_source,
         "init_noise_rad": ecfg.init_noise,
         "conditions": {},
         "figures": [],
@@ -402,7 +421,7 @@ def run_balance(
     # The summary first: a video that fails (or is interrupted) loses nothing.
     _write_summary(out, summary)
     if video:
-        model = env_config.model_path if env_config else None
+        model = ecfg.model_path
         summary.update(
             _video(tr["qpos"][0], out, model, video_size, video_seconds, video_fps)
         )
@@ -447,7 +466,13 @@ def format_summary(summary: dict) -> str:
         f"{summary['robots_per_condition']} robot(s) per condition, "
         f"{summary['wall_s']} s wall",
         f"learner outputs: {','.join(summary.get('learner_outputs', ['arms']))}; "
-        f"feedback: {summary.get('feedback', 'none')}; start noise "
+        f"feedback: {summary.get('feedback', 'none')}"
+        + (
+            f" ({summary['feedback_source']})"
+            if summary.get("feedback_source", "").startswith("evolved")
+            else ""
+        )
+        + "; start noise "
         f"{summary.get('init_noise_rad', 0.0):g} rad",
     ]
     for cond, c in summary["conditions"].items():

@@ -292,6 +292,14 @@ def _add_physics(p):
         help="physics.kind: planar (the paper's walker) or mjx (the 3-D humanoid, "
         "MuJoCo C on a CPU; [physics] in --config for the rest) (default: preset)",
     )
+    p.add_argument(
+        "--feedback",
+        metavar="SPEC",
+        help="physics.feedback, 3-D only (beyond the paper): sensory feedback into "
+        "the oscillator during the walks, SIGNAL:JOINT:GAIN[,...] as for `cpgevo "
+        "balance`; a GAIN of 'evolve' is a gene after the 53, in [0, "
+        "physics.feedback_gain_max] (default: preset, none)",
+    )
 
 
 def _evolve_config(args):
@@ -310,6 +318,7 @@ def _evolve_config(args):
             "evolution.children": args.children,
             "run.devices": args.devices,
             "physics.kind": args.physics,
+            "physics.feedback": args.feedback,
         },
     )
 
@@ -411,7 +420,11 @@ def _cmd_sweep(args):
     from cpgevo import artifacts, config, evolution, multihost
 
     sweep = config.load_sweep(args.config)
-    flags = {"run.devices": args.devices, "physics.kind": args.physics}
+    flags = {
+        "run.devices": args.devices,
+        "physics.kind": args.physics,
+        "physics.feedback": args.feedback,
+    }
     if any(v is not None for v in flags.values()):
         base = config.with_overrides(sweep.base, **flags)
         sweep = dataclasses.replace(sweep, base=base)
@@ -540,7 +553,11 @@ def _add_balance(sub):
         "Figs. 10 and 11 and a video (cpgevo/balance_run.py).",
     )
     src = p.add_mutually_exclusive_group()
-    src.add_argument("--genes", help="JSON file with 53 genes")
+    src.add_argument(
+        "--genes",
+        help="JSON file with 53 genes, or a best.json (one of a 3-D run that "
+        "evolved feedback gains walks with them unless --feedback is given)",
+    )
     src.add_argument("--paper", action="store_true", help="Table IV genes (default)")
     src.add_argument("--run", help="a 'cpgevo evolve' run folder (its best.json)")
     p.add_argument("--seconds", type=float, default=60.0, help="simulated s (60)")
@@ -555,9 +572,10 @@ def _add_balance(sub):
         metavar="SPEC",
         help="sensory feedback into the oscillator (beyond the paper): "
         "SIGNAL:JOINT:GAIN,... with signals roll, roll_rate (into hip_roll), "
-        "pitch, pitch_rate (into hip_pitch) and gains >= 0, e.g. "
-        "roll:hip_roll:0.5,pitch_rate:hip_pitch:0.1; the signs are the "
-        "corrective ones (cpgevo/feedback.py) (default: none, the paper)",
+        "pitch, pitch_rate, contact (foot contact, into hip_pitch) and gains "
+        ">= 0, e.g. roll:hip_roll:0.5,pitch_rate:hip_pitch:0.1; the signs are "
+        "the corrective ones (cpgevo/feedback.py) (default: none, the paper; "
+        "for a best.json with evolved feedback, its own)",
     )
     p.add_argument(
         "--learner-outputs",
@@ -603,6 +621,7 @@ def _cmd_balance(args):
         env_config=env_cfg,
         balance_config=bcfg,
         progress=True,
+        gait_feedback=args.feedback is None,
     )
     print(balance_run.format_summary(summary))
     print(f"outputs: {args.out}")

@@ -120,6 +120,26 @@ class RunConfig:
 
         return physics.term_names(self.physics)
 
+    @property
+    def n_genes(self) -> int:
+        """Genes of a genome: the 53, plus one per evolved feedback gain
+        (``[physics] feedback``, beyond the paper)."""
+        from cpgevo import genome
+
+        extra = 0 if self.physics is None else self.physics.n_feedback_genes
+        return genome.N_GENES + extra
+
+    def gene_bounds(self):
+        """``(low[G], high[G])`` float32: ``bounds`` for the 53, then
+        ``[0, physics.feedback_gain_max]`` for each evolved feedback gain."""
+        import numpy as np
+
+        extra = self.n_genes - len(self.bounds.low())
+        gmax = 0.0 if extra == 0 else self.physics.feedback_gain_max
+        low = np.concatenate([self.bounds.low(), np.zeros(extra, np.float32)])
+        high = np.concatenate([self.bounds.high(), np.full(extra, gmax, np.float32)])
+        return low.astype(np.float32), high.astype(np.float32)
+
 
 @dataclasses.dataclass(frozen=True)
 class SweepRun:

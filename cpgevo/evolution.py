@@ -209,7 +209,7 @@ def _initial_fn(
 
     def init(key, fparams, genes0=None):
         key_pop, key_ga = jax.random.split(key)
-        genes = genes0 if seeded else genome.sample(key_pop, n, cfg.bounds)
+        genes = genes0 if seeded else genome.sample_in(key_pop, n, *cfg.gene_bounds())
         fit, terms = evaluate(genes, fparams)
         fit = jnp.where(jnp.isfinite(fit), fit, worst).astype(jnp.float32)
         ga = ssga.init(key_ga, genes, fit, terms)
@@ -245,8 +245,7 @@ def _chunk_fn(cfg: config.RunConfig, evaluator: Evaluator, batched: bool):
     compiled chunk serves a final partial chunk and a resumed run.
     """
     ga_cfg = _ga_config(cfg)
-    low = jnp.asarray(cfg.bounds.low())
-    high = jnp.asarray(cfg.bounds.high())
+    low, high = (jnp.asarray(b) for b in cfg.gene_bounds())
     snaps = jnp.asarray(snapshot_generations(cfg.evolution.generations), jnp.int32)
     log_every, worst = cfg.run.log_every, fitness.WORST_FITNESS
     mesh = _chunk_mesh(cfg, batched)
@@ -429,7 +428,8 @@ def evolve(
     seed_genes, seed_record = None, None
     if init_from is not None:
         seed_genes, seed_record = runfolder.seed_population(
-            Path(init_from), cfg.evolution.population, cfg.bounds, cfg.evolution.seed
+            Path(init_from), cfg.evolution.population, cfg.gene_bounds(),
+            cfg.evolution.seed,
         )
         multihost.check_same("seed populations", seed_record)
 
@@ -635,7 +635,7 @@ def resume(
                 seed_genes, _ = runfolder.seed_population(
                     Path(src["path"]),
                     new.evolution.population,
-                    new.bounds,
+                    new.gene_bounds(),
                     new.evolution.seed,
                 )
         return _drive(

@@ -9,18 +9,30 @@ feedback. Here the trunk IMU's tilt and rate feed chosen neuron pairs::
 * ``signal``: ``roll``, ``pitch`` (rad, ``humanoid.quat_to_tilt``: roll > 0
   leans right, pitch > 0 forward) or ``roll_rate``, ``pitch_rate`` (rad/s,
   the gyro's x and y), measured over the last control cycle.
-* ``joint``: ``hip_roll`` (roll signals) or ``hip_pitch`` (pitch signals):
-  the reading's neuron pair of that joint in both legs. Feeding a pair
-  ``+u`` / ``-u`` shifts its Eq. (4) angle ``mu (y_a - y_b)`` toward ``+u``.
-* ``gain`` >= 0 (tonic units per rad or rad/s). Its sign is not the user's:
+  ``contact`` is the phase-dependent input of the feet: +1 while only the
+  left sole touches the floor (its bottom within :data:`CONTACT_HEIGHT`),
+  -1 while only the right one does, 0 in double support or flight.
+* ``joint``: ``hip_roll`` (roll signals) or ``hip_pitch`` (pitch and contact
+  signals): the reading's neuron pair of that joint in both legs. Feeding a
+  pair ``+u`` / ``-u`` shifts its Eq. (4) angle ``mu (y_a - y_b)`` toward
+  ``+u``. Tilt terms shift both legs the same way; the contact term the two
+  legs opposite ways: the loaded leg's hip toward extension (its sole moves
+  back under the body, pushing it forward), the other's toward flexion (the
+  swing), so touch-down entrains the hips' phase (Taga's contact feedback).
+* ``gain`` >= 0 (tonic units per rad or rad/s), or ``evolve``: a gene of
+  the 3-D evolution (``[physics] feedback``, ``cpgevo.walk3d``), in
+  ``[0, physics.feedback_gain_max]``, appended to the 53 in the spec's order
+  (None in :class:`FeedbackConfig`). Its sign is not the user's:
   ``c_joint`` is the *corrective* sign, computed from the robot's legs
   (:func:`corrective_signs`): the direction of the joint-space shift (through
   Eqs. 4-6, foot-flat ankles included) that moves the CoM back over the feet
   against the lean (a lean right moves the CoM left of the soles' centre, a
-  forward lean moves it back).
+  forward lean moves it back); for ``contact``, the shift that moves a sole
+  backward relative to the trunk.
 
-The planar walker has no dynamics: its trunk never tilts, so every feedback
-signal is zero there and the planar fitness is unchanged by feedback. A
+The planar walker has no dynamics: its trunk never tilts and its feet are
+placed, not loaded, so feedback is not applied there (its signals are taken
+as zero) and the planar fitness is unchanged by feedback. A
 :class:`FeedbackConfig` is part of ``humanoid.HumanoidConfig`` (hashable).
 """
 
@@ -32,21 +44,23 @@ import functools
 import jax.numpy as jnp
 import numpy as np
 
-from cpgevo import gait
+from cpgevo import gait, genome
 from cpgevo.errors import ConfigError
 
-SIGNALS = ("roll", "roll_rate", "pitch", "pitch_rate")
+SIGNALS = ("roll", "roll_rate", "pitch", "pitch_rate", "contact")
 JOINTS = ("hip_roll", "hip_pitch")
-PLANE = {"roll": "hip_roll", "roll_rate": "hip_roll",
-         "pitch": "hip_pitch", "pitch_rate": "hip_pitch"}  # fmt: skip
+PLANE = {"roll": "hip_roll", "roll_rate": "hip_roll", "pitch": "hip_pitch",
+         "pitch_rate": "hip_pitch", "contact": "hip_pitch"}  # fmt: skip
 # Largest signals the oscillator is checked against (validate): a fall.
-SIGNAL_BOUND = {"roll": 1.0, "pitch": 1.0, "roll_rate": 10.0, "pitch_rate": 10.0}
+SIGNAL_BOUND = {"roll": 1.0, "pitch": 1.0, "roll_rate": 10.0, "pitch_rate": 10.0,
+                "contact": 1.0}  # fmt: skip
+CONTACT_HEIGHT = 0.005  # m: a sole's bottom this close to the floor touches it
 
 
 @dataclasses.dataclass(frozen=True)
 class FeedbackConfig:
     """Feedback terms ``((signal, joint, gain), ...)``; empty = none (the
-    paper)."""
+    paper). A gain of None is evolved (a gene, :attr:`evolved`)."""
 
     terms: tuple[tuple[str, str, float], ...] = ()
 
@@ -72,6 +86,8 @@ class FeedbackConfig:
                     f"feedback: {signal} feeds {PLANE[signal]}, not {joint} "
                     "(each plane's signals drive that plane's hip)"
                 )
+            if gain is None:
+                continue
             if not (isinstance(gain, int | float) and np.isfinite(gain) and gain >= 0):
                 raise ConfigError(
                     f"feedback: gain of {signal}:{joint} must be a finite number "
@@ -80,17 +96,39 @@ class FeedbackConfig:
 
     @property
     def on(self) -> bool:
-        return any(g > 0 for _, _, g in self.terms)
+        return any(g is None or g > 0 for _, _, g in self.terms)
+
+    @property
+    def evolved(self) -> tuple[int, ...]:
+        """Indices of the terms whose gains are genes, in gene order."""
+        return tuple(i for i, (_, _, g) in enumerate(self.terms) if g is None)
+
+    def with_gains(self, gains) -> FeedbackConfig:
+        """The config with the evolved gains set to ``gains`` (gene order)."""
+        gains = [float(g) for g in np.asarray(gains, np.float64).reshape(-1)]
+        if len(gains) != len(self.evolved):
+            raise ConfigError(
+                f"feedback {self.describe()}: {len(self.evolved)} evolved gains, "
+                f"got {len(gains)}"
+            )
+        terms = list(self.terms)
+        for i, g in zip(self.evolved, gains, strict=True):
+            terms[i] = (terms[i][0], terms[i][1], max(g, 0.0))
+        return FeedbackConfig(tuple(terms))
 
     def describe(self) -> str:
         if not self.terms:
             return "none"
-        return ",".join(f"{s}:{j}:{g:g}" for s, j, g in self.terms)
+        return ",".join(
+            f"{s}:{j}:{'evolve' if g is None else format(g, 'g')}"
+            for s, j, g in self.terms
+        )
 
 
-def parse(spec: str | None) -> FeedbackConfig:
+def parse(spec: str | None, evolve: bool = False) -> FeedbackConfig:
     """``"roll:hip_roll:0.5,pitch_rate:hip_pitch:0.1"`` -> FeedbackConfig
-    (None, "" or "none": no feedback)."""
+    (None, "" or "none": no feedback). With ``evolve`` a gain may be
+    ``evolve`` (a gene of the 3-D evolution)."""
     if spec is None or spec.strip() in ("", "none"):
         return FeedbackConfig()
     terms = []
@@ -101,12 +139,36 @@ def parse(spec: str | None) -> FeedbackConfig:
                 f"feedback: {item.strip()!r} is not SIGNAL:JOINT:GAIN "
                 "(e.g. roll:hip_roll:0.5)"
             )
+        if parts[2].strip() == "evolve":
+            if not evolve:
+                raise ConfigError(
+                    f"feedback: {item.strip()!r}: evolved gains are genes of a 3-D "
+                    "evolution ([physics] feedback); give a number here"
+                )
+            terms.append((parts[0], parts[1], None))
+            continue
         try:
             gain = float(parts[2])
         except ValueError:
-            raise ConfigError(f"feedback: gain {parts[2]!r} is not a number") from None
+            raise ConfigError(
+                f"feedback: gain {parts[2]!r} is not a number"
+                + (" or 'evolve'" if evolve else "")
+            ) from None
         terms.append((parts[0], parts[1], gain))
     return FeedbackConfig(tuple(terms))
+
+
+def split(genes, config: FeedbackConfig) -> tuple[np.ndarray, FeedbackConfig]:
+    """A genome ``[53 + E]`` of a run with ``config`` -> its 53 gait genes and
+    the feedback with the evolved gains set (genes 53..)."""
+    genes = np.asarray(genes, np.float32).reshape(-1)
+    n = genome.N_GENES + len(config.evolved)
+    if genes.shape[0] != n:
+        raise ConfigError(
+            f"feedback {config.describe()}: a genome has {n} genes, "
+            f"got {genes.shape[0]}"
+        )
+    return genes[: genome.N_GENES], config.with_gains(genes[genome.N_GENES :])
 
 
 def _pairs(reading: gait.Reading) -> dict[str, tuple[np.ndarray, np.ndarray]]:
@@ -127,7 +189,8 @@ def corrective_signs(robot, reading_name: str) -> dict[str, float]:
     """For each joint, the sign ``c`` such that a joint-space shift ``c * s``
     on both legs for a positive lean ``s`` moves the CoM against the lean,
     measured on the legs' kinematics (``walker2d.leg_kinematics``) through
-    Eqs. (4)-(6) at the standing pose."""
+    Eqs. (4)-(6) at the standing pose; and under ``"contact"`` the sign of
+    the left hip-pitch shift that moves the left sole backward."""
     from cpgevo import walker2d
 
     geom = walker2d.geometry(robot)
@@ -151,30 +214,52 @@ def corrective_signs(robot, reading_name: str) -> dict[str, float]:
             out[joint] = 1.0 if d[1] > 0 else -1.0
         else:  # lean forward (top to +x): CoM to -x
             out[joint] = 1.0 if d[0] < 0 else -1.0
+            # The left sole relative to the trunk under the same shift.
+            back = (k1.sole[0, 0] - k1.com[0]) - (k0.sole[0, 0] - k0.com[0])
+            out["contact"] = 1.0 if float(back) < 0 else -1.0
     return out
 
 
 def matrix(config: FeedbackConfig, robot, reading_name: str) -> np.ndarray:
-    """``G[12, 4]``: tonic input = ``G @ signals`` with signals in
-    :data:`SIGNALS` order."""
-    g = np.zeros((12, len(SIGNALS)), np.float32)
+    """``G[12, 5]``: tonic input = ``G @ signals`` with signals in
+    :data:`SIGNALS` order (every gain set: :meth:`FeedbackConfig.with_gains`)."""
+    if config.evolved:
+        raise ConfigError(f"feedback {config.describe()}: evolved gains are not set")
+    fixed, _ = matrices(config, robot, reading_name)
+    return fixed
+
+
+def matrices(config: FeedbackConfig, robot, reading_name: str):
+    """``(fixed[12, 5], units[E, 12, 5])``: the matrix of the fixed terms and
+    one per evolved term at gain 1, so that a genome's ``G = fixed +
+    sum_e gene_e * units[e]``."""
+    fixed = np.zeros((12, len(SIGNALS)), np.float32)
+    units = np.zeros((len(config.evolved), 12, len(SIGNALS)), np.float32)
     if not config.terms:
-        return g
+        return fixed, units
     signs = corrective_signs(robot, reading_name)
     pairs = _pairs(gait.reading(reading_name))
-    for signal, joint, gain in config.terms:
+    evolved = config.evolved
+    for i, (signal, joint, gain) in enumerate(config.terms):
+        g = units[evolved.index(i)] if gain is None else fixed
+        gain = 1.0 if gain is None else gain
         col = SIGNALS.index(signal)
-        for pair, side_sign in pairs[joint]:
-            k = gain * signs[joint] * side_sign
+        for leg, (pair, side_sign) in enumerate(pairs[joint]):
+            if signal == "contact":  # opposite ways on the two legs
+                k = gain * signs["contact"] * side_sign * (1.0 if leg == 0 else -1.0)
+            else:
+                k = gain * signs[joint] * side_sign
             g[pair[0], col] += k
             g[pair[1], col] -= k
-    return g
+    return fixed, units
 
 
-def signals(tilt, gyro):
-    """The signal vector ``[4]`` (``SIGNALS`` order) from the IMU's tilt
-    ``[2]`` (pitch, roll) and gyro ``[3]``."""
-    return jnp.stack([tilt[1], gyro[0], tilt[0], gyro[1]])
+def signals(tilt, gyro, sole_bottoms):
+    """The signal vector ``[5]`` (``SIGNALS`` order) from the IMU's tilt
+    ``[2]`` (pitch, roll) and gyro ``[3]``, and the heights ``[2]`` (m, left,
+    right) of the soles' bottoms above the floor."""
+    touch = (sole_bottoms < CONTACT_HEIGHT).astype(jnp.float32)
+    return jnp.stack([tilt[1], gyro[0], tilt[0], gyro[1], touch[0] - touch[1]])
 
 
 def check_finite(config: FeedbackConfig, W, robot, reading_name: str, osc) -> None:

@@ -14,11 +14,15 @@ One evaluation of N genomes::
         -> per control step: trunk, CoM, both soles, uprightness  [N*K, T, 14]
     score each walk (JAX), aggregate over the K starts -> fitness[N], terms[N, 9]
 
-Physics (``impl``): ``"c"`` is MuJoCo C (float64, ``mujoco.rollout`` on a
-thread pool) called from inside the jitted program with ``jax.pure_callback``:
+The walks are ``cpgevo.walk3d``'s. Physics (``impl``): ``"c"`` is MuJoCo C
+(float64) called from inside the jitted program with ``jax.pure_callback``:
 the oscillator and the fitness stay in JAX, the rollout is one host call per
-evaluation (the oscillator is open-loop: its targets do not depend on the
-body). ``"jax"`` is MJX (float32) in the same program, vmapped. ``"auto"``
+evaluation (the paper's oscillator is open-loop: its targets do not depend on
+the body). With sensory feedback (``physics.feedback``, beyond the paper;
+its evolved gains are genes 53.., ``genes[N, 53 + E]``) the walks are closed
+loop: oscillator and physics alternate every control cycle
+(``walk3d.closed_loop``). ``"jax"`` is MJX (float32) in the same program,
+vmapped. ``"auto"
 picks C on a CPU backend (5-11x faster there, docs/benchmarks.md) and MJX
 on an accelerator. Both use ``humanoid.HumanoidConfig``'s model and options,
 so a gait scored here is what ``humanoid.HumanoidEnv`` and
@@ -57,16 +61,12 @@ walker's cart-table ZMP of the measured CoM against axis-aligned soles.
 from __future__ import annotations
 
 import functools
-import os
-import threading
 
 import jax
 import jax.numpy as jnp
-import mujoco
 import numpy as np
-from mujoco import rollout as mj_rollout
 
-from cpgevo import fitness, humanoid, walker2d
+from cpgevo import feedback, fitness, genome, humanoid, walk3d, walker2d
 from cpgevo.controller import Controller
 from cpgevo.errors import ConfigError
 from cpgevo.oscillator import CONTROL_PERIOD_S
@@ -75,11 +75,6 @@ from cpgevo.physics import TERM_NAMES, PhysicsConfig, resolve_impl
 DT = CONTROL_PERIOD_S
 SUPPORT_SWITCH_HEIGHT = 0.003  # m: support passes when its sole rises this much
 _START_STREAM = 0x3D57A27  # folded into the run's seed for the K starts
-
-# Observation layout per control step (both physics).
-OBS = ("x", "y", "z", "vx", "upright", "com_x", "com_y", "com_z",
-       "lx", "ly", "lz", "rx", "ry", "rz")  # fmt: skip
-N_OBS = len(OBS)
 
 
 def env_config(fitness_config: fitness.FitnessConfig) -> humanoid.HumanoidConfig:
@@ -91,11 +86,6 @@ def env_config(fitness_config: fitness.FitnessConfig) -> humanoid.HumanoidConfig
         foot_clearance=fitness_config.foot_clearance,
         reset_on_fall=False,
     )
-
-
-@functools.lru_cache(maxsize=8)
-def _env(cfg: humanoid.HumanoidConfig) -> humanoid.HumanoidEnv:
-    return humanoid.HumanoidEnv(cfg)
 
 
 # -- starts -----------------------------------------------------------------------
@@ -120,176 +110,6 @@ def starts(physics: PhysicsConfig, seed: int, robot) -> tuple[np.ndarray, np.nda
     qvel = np.zeros((k, robot.mj_model.nv))
     qvel[:, :2] = physics.push * push
     return qpos, qvel
-
-
-# -- MuJoCo C from inside jit ----------------------------------------------------------
-
-
-def c_model(env: humanoid.HumanoidEnv) -> mujoco.MjModel:
-    """The env's physics model (``make_mj_model``) with three sensors added
-    for the fitness: the two foot boxes' positions and the trunk subtree's
-    CoM. Sensors do not change the physics."""
-    r = env.robot
-    spec = mujoco.MjSpec.from_file(str(r.path))
-    m0 = r.mj_model
-    for gid in r.foot_geoms:
-        s = spec.add_sensor()
-        s.type = mujoco.mjtSensor.mjSENS_FRAMEPOS
-        s.objtype = mujoco.mjtObj.mjOBJ_GEOM
-        s.objname = mujoco.mj_id2name(m0, mujoco.mjtObj.mjOBJ_GEOM, int(gid))
-    s = spec.add_sensor()
-    s.type = mujoco.mjtSensor.mjSENS_SUBTREECOM
-    s.objtype = mujoco.mjtObj.mjOBJ_BODY
-    s.objname = mujoco.mj_id2name(m0, mujoco.mjtObj.mjOBJ_BODY, int(r.root_body))
-    m = spec.compile()
-    ref = env.mj_model
-    for name in ("timestep", "solver", "iterations", "ls_iterations", "jacobian",
-                 "integrator"):  # fmt: skip
-        setattr(m.opt, name, getattr(ref.opt, name))
-    return m
-
-
-def n_threads() -> int:
-    """Threads for MuJoCo C rollouts: the CPUs this process may use."""
-    try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except AttributeError:  # not on Linux
-        return max(1, os.cpu_count() or 1)
-
-
-class CPhysics:
-    """Batched MuJoCo C walks (float64) for a host callback.
-
-    ``run(qpos0[B, nq], qvel0[B, nv], targets[B, T, 12]) -> obs[B, T, 14]``
-    (float32, :data:`OBS` after each 0.01 s control cycle): arms at 0, the
-    leg servo targets held for the cycle's ``n_substeps`` physics steps, one
-    ``mujoco.rollout`` over the batch on a pool of :func:`n_threads` threads.
-    Each row is computed independently: a batch's split over devices or
-    threads does not change a number.
-    """
-
-    def __init__(self, env: humanoid.HumanoidEnv, threads: int | None = None):
-        self.env = env
-        self.model = c_model(env)
-        self.threads = n_threads() if threads is None else threads
-        self._datas = [mujoco.MjData(self.model) for _ in range(self.threads)]
-        self._pool = None
-        self._lock = threading.Lock()
-        r, m = env.robot, self.model
-        self._spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
-        self._nstate = mujoco.mj_stateSize(m, self._spec)
-        base = mujoco.MjData(m)
-        mujoco.mj_resetData(m, base)
-        self._base = base
-        sd = r.mj_model.nsensordata  # the added sensors come after the robot's
-        self._foot_adr = np.array([sd, sd + 3])
-        self._com_adr = sd + 6
-        self._quat_adr = r.quat_adr
-
-    def initial_state(self, qpos: np.ndarray, qvel: np.ndarray) -> np.ndarray:
-        m, d = self.model, self._base
-        out = np.empty((len(qpos), self._nstate))
-        for i in range(len(qpos)):
-            mujoco.mj_resetData(m, d)
-            d.qpos[:] = qpos[i]
-            d.qvel[:] = qvel[i]
-            mujoco.mj_getState(m, d, out[i], self._spec)
-        return out
-
-    def run(self, qpos0, qvel0, targets) -> np.ndarray:
-        qpos0, qvel0 = np.asarray(qpos0, np.float64), np.asarray(qvel0, np.float64)
-        targets = np.asarray(targets, np.float64)
-        b, t = targets.shape[:2]
-        if b == 0:
-            return np.zeros((0, t, N_OBS), np.float32)
-        r, n_sub = self.env.robot, self.env.config.n_substeps
-        ctrl = np.zeros((b, t, self.model.nu))
-        ctrl[:, :, r.leg_actuator] = targets
-        ctrl = np.repeat(ctrl, n_sub, axis=1)
-        state0 = self.initial_state(qpos0, qvel0)
-        with self._lock:  # one rollout at a time on the pool
-            if self._pool is None:
-                self._pool = mj_rollout.Rollout(nthread=self.threads)
-            state, sens = self._pool.rollout(
-                self.model, self._datas, state0, ctrl, skip_checks=False
-            )
-        state, sens = state[:, n_sub - 1 :: n_sub], sens[:, n_sub - 1 :: n_sub]
-        nq = self.model.nq
-        qpos = state[..., 1 : 1 + nq]  # the state starts with the time
-        qvel = state[..., 1 + nq : 1 + nq + self.model.nv]
-        q = sens[..., self._quat_adr : self._quat_adr + 4]
-        upright = 1.0 - 2.0 * (q[..., 1] ** 2 + q[..., 2] ** 2)
-        fa, ca = self._foot_adr, self._com_adr
-        obs = np.concatenate(
-            [
-                qpos[..., :3],
-                qvel[..., :1],
-                upright[..., None],
-                sens[..., ca : ca + 3],
-                sens[..., fa[0] : fa[0] + 3],
-                sens[..., fa[1] : fa[1] + 3],
-            ],
-            axis=-1,
-        )
-        return obs.astype(np.float32)
-
-    def __call__(self, qpos0, qvel0, targets):
-        """The host callback: any leading batch dims (a sweep's vmap)."""
-        lead = targets.shape[:-2]
-        t = targets.shape[-2]
-        out = self.run(
-            np.reshape(qpos0, (-1, qpos0.shape[-1])),
-            np.reshape(qvel0, (-1, qvel0.shape[-1])),
-            np.reshape(targets, (-1, t, targets.shape[-1])),
-        )
-        return out.reshape(lead + (t, N_OBS))
-
-
-@functools.lru_cache(maxsize=8)
-def c_physics(cfg: humanoid.HumanoidConfig) -> CPhysics:
-    return CPhysics(_env(cfg))
-
-
-def _c_observe(cphys: CPhysics, qpos0, qvel0, targets):
-    shape = jax.ShapeDtypeStruct(targets.shape[:-1] + (N_OBS,), jnp.float32)
-    return jax.pure_callback(
-        cphys, shape, qpos0, qvel0, targets, vmap_method="broadcast_all"
-    )
-
-
-# -- MJX --------------------------------------------------------------------------
-
-
-def _mjx_observe_one(env: humanoid.HumanoidEnv, qpos0, qvel0, targets):
-    r = env.robot
-    data = env._stand_data.replace(
-        qpos=qpos0.astype(jnp.float32), qvel=qvel0.astype(jnp.float32)
-    )
-    leg_act = jnp.asarray(r.leg_actuator)
-    feet = jnp.asarray(r.foot_geoms)
-
-    def body(d, q_leg):
-        ctrl = jnp.zeros(env.mj_model.nu, jnp.float32).at[leg_act].set(q_leg)
-        d = env.physics(d, ctrl)
-        quat = d.sensordata[r.quat_adr : r.quat_adr + 4]
-        upright = 1.0 - 2.0 * (quat[1] ** 2 + quat[2] ** 2)
-        obs = jnp.concatenate(
-            [
-                d.qpos[:3],
-                d.qvel[:1],
-                upright[None],
-                d.subtree_com[r.root_body],
-                d.geom_xpos[feet[0]],
-                d.geom_xpos[feet[1]],
-            ]
-        )
-        return d, obs
-
-    return jax.lax.scan(body, data, targets)[1]
-
-
-def _mjx_observe(env, qpos0, qvel0, targets):
-    return jax.vmap(functools.partial(_mjx_observe_one, env))(qpos0, qvel0, targets)
 
 
 # -- scoring --------------------------------------------------------------------------
@@ -374,33 +194,42 @@ def score_walk(obs, params: fitness.FitnessParams, fconfig, physics: PhysicsConf
 
 @functools.lru_cache(maxsize=32)
 def evaluator(physics: PhysicsConfig, seed: int):
-    """The 3-D evaluator of a run: ``(genes[N, 53], fparams, fitness_config,
+    """The 3-D evaluator of a run: ``(genes[N, G], fparams, fitness_config,
     osc) -> (fitness[N], terms[N, 9])``, jit- and vmap-able, the same object
-    for the same arguments (so the driver's compiled chunks are reused)."""
+    for the same arguments (so the driver's compiled chunks are reused).
+
+    ``G`` is 53, plus one per evolved gain of ``physics.feedback``; with
+    feedback the walks run closed-loop (``walk3d.closed_loop``)."""
     if not physics.three_d:
         raise ConfigError("fitness3d.evaluator needs physics.kind = 'mjx'")
 
     impl = resolve_impl(physics.impl)
+    fb = physics.feedback_config
 
     def evaluate(genes, fparams, fconfig, osc):
         env_cfg = env_config(fconfig)
         with jax.ensure_compile_time_eval():  # built once, outside any trace
-            env = _env(env_cfg)
-            cphys = c_physics(env_cfg) if impl == "c" else None
+            env = walk3d.env(env_cfg)
+            cphys = walk3d.c_physics(env_cfg) if impl == "c" else None
         robot = env.robot
         qpos_k, qvel_k = starts(physics, seed, robot)
         n, k, t = genes.shape[0], physics.starts, physics.n_steps
         finite_genes = jnp.all(jnp.isfinite(genes), axis=-1)
         genes = jnp.where(finite_genes[:, None], genes, 0.0)
-        legs = Controller(osc=osc, reading=fconfig.reading, feet=env.feet)
-        targets = legs.rollout_genes(genes, t)
-        targets = jnp.repeat(targets, k, axis=0)  # [N*K, T, 12], genome-major
         qpos0 = jnp.tile(jnp.asarray(qpos_k, jnp.float32), (n, 1))
         qvel0 = jnp.tile(jnp.asarray(qvel_k, jnp.float32), (n, 1))
-        if impl == "c":
-            obs = _c_observe(cphys, qpos0, qvel0, targets)
+        if fb.on:
+            W, mu, G = feedback_genome(genes, fb, robot, fconfig.reading)
+            W, mu, G = (jnp.repeat(x, k, axis=0) for x in (W, mu, G))
+            obs = walk3d.closed_loop(impl, env_cfg, W, mu, G, qpos0, qvel0, t, osc)
         else:
-            obs = _mjx_observe(env, qpos0, qvel0, targets)
+            legs = Controller(osc=osc, reading=fconfig.reading, feet=env.feet)
+            targets = legs.rollout_genes(genes, t)
+            targets = jnp.repeat(targets, k, axis=0)  # [N*K, T, 12], genome-major
+            if impl == "c":
+                obs = walk3d.observe_c(cphys, qpos0, qvel0, targets)
+            else:
+                obs = walk3d.observe_mjx(env, qpos0, qvel0, targets)
         f, terms = jax.vmap(
             lambda o: score_walk(o, fparams, fconfig, physics, env_cfg, robot)
         )(obs)
@@ -412,6 +241,18 @@ def evaluator(physics: PhysicsConfig, seed: int):
         return fit.astype(jnp.float32), jnp.where(valid[:, None], terms, 0.0)
 
     return evaluate
+
+
+def feedback_genome(genes, fb: feedback.FeedbackConfig, robot, reading: str):
+    """``genes[N, 53 + E]`` -> ``W[N, 12, 12]``, ``mu[N, 3]`` and the feedback
+    matrices ``G[N, 12, 5]``: the fixed terms' plus each evolved gain (genes
+    53.., clipped at 0) times its term's unit matrix (``feedback.matrices``)."""
+    with jax.ensure_compile_time_eval():  # from the legs' kinematics, once
+        fixed, units = feedback.matrices(fb, robot, reading)
+    W, mu = genome.decode(genes[:, : genome.N_GENES])
+    gains = jnp.maximum(genes[:, genome.N_GENES :], 0.0)
+    G = jnp.asarray(fixed)[None] + jnp.einsum("ne,eij->nij", gains, jnp.asarray(units))
+    return W, mu, G
 
 
 def walk_metrics(genes, physics: PhysicsConfig, fconfig=None, params=None,
@@ -443,26 +284,32 @@ def check_walk(
     n_perturbed: int = 32,
     noise: float = 0.02,
     seed: int = 1,
+    fb: feedback.FeedbackConfig | None = None,
 ) -> dict:
     """Does ``genes`` walk in MuJoCo C (float64), arms at 0, with the servo
     targets the evaluator computes (``screen.c_walk``)? From the standing
     start for ``standing_s``, and from ``n_perturbed`` starts with ``noise``
     rad on every joint (a NumPy stream per start from ``seed``, not the
     run's own starts) for ``perturbed_s``. Speeds are forward progress over
-    the time up (m/s)."""
+    the time up (m/s). With feedback ``fb`` (every gain set) the walks run
+    closed-loop in MuJoCo C (``walk3d.closed_loop``) from the same starts;
+    ``genes`` are then the 53 of the gait."""
     from cpgevo import screen
 
     fconfig = fitness.default_config() if fconfig is None else fconfig
     cfg = env_config(fconfig)
     genes = np.asarray(genes, np.float32).reshape(1, -1)
-    stand = screen.c_first_fall(genes, standing_s, cfg)
-    pert = screen.c_first_fall(
-        np.repeat(genes, n_perturbed, 0), perturbed_s, cfg, noise, seed
-    )
+    if fb is not None and fb.on:
+        walk = functools.partial(_closed_first_fall, fb=fb)
+    else:
+        walk = screen.c_first_fall
+    stand = walk(genes, standing_s, cfg)
+    pert = walk(np.repeat(genes, n_perturbed, 0), perturbed_s, cfg, noise, seed)
     up = ~pert["fell"]
     speed = pert["forward_m"] / pert["first_fall_s"]
     return {
-        "physics": "MuJoCo C (float64), arms at 0",
+        "physics": "MuJoCo C (float64), arms at 0"
+        + ("" if walk is screen.c_first_fall else f", feedback {fb.describe()}"),
         "standing": {
             "seconds": standing_s,
             "first_fall_s": float(stand["first_fall_s"][0]),
@@ -480,4 +327,49 @@ def check_walk(
             "speed_up_min": float(speed[up].min()) if up.any() else None,
             "speed_up_median": float(np.median(speed[up])) if up.any() else None,
         },
+    }
+
+
+def _closed_first_fall(genes, seconds, cfg, noise=0.0, seed=0, *, fb):
+    """``screen.c_first_fall`` with feedback ``fb``: the same starts (the
+    ``stand`` keyframe plus ``noise`` rad on every joint, a NumPy stream per
+    robot from ``seed``), closed-loop walks in MuJoCo C, stopped (scored) at
+    the first fall."""
+    env = walk3d.env(cfg)
+    r = env.robot
+    genes = np.atleast_2d(np.asarray(genes, np.float32))
+    n, t = len(genes), round(seconds / DT)
+    joints = np.concatenate([r.leg_qpos_adr, r.arm_qpos_adr])
+    qpos = np.tile(r.stand_qpos, (n, 1))
+    if noise > 0:
+        for i in range(n):
+            rng = np.random.default_rng([seed, i])
+            qpos[i, joints] += noise * rng.standard_normal(len(joints))
+    G = np.broadcast_to(
+        feedback.matrix(fb, r, cfg.reading), (n, 12, len(feedback.SIGNALS))
+    )
+    W, mu = genome.decode(jnp.asarray(genes))
+    osc = env.osc_params
+    run = jax.jit(
+        lambda W, mu, G, q, v: walk3d.closed_loop("c", cfg, W, mu, G, q, v, t, osc)
+    )
+    obs = np.asarray(
+        run(
+            W,
+            mu,
+            jnp.asarray(G),
+            jnp.asarray(qpos, jnp.float32),
+            jnp.zeros((n, r.mj_model.nv), jnp.float32),
+        )  # fmt: skip
+    )
+    fell = (obs[..., 4] < np.cos(cfg.fall_tilt)) | (obs[..., 2] < cfg.fall_height)
+    fell |= ~np.all(np.isfinite(obs), axis=-1)
+    any_fall = fell.any(axis=1)
+    first = np.where(any_fall, fell.argmax(axis=1), t - 1)
+    rows = np.arange(n)
+    return {
+        "first_fall_s": np.where(any_fall, (first + 1) * DT, t * DT),
+        "fell": any_fall,
+        "forward_m": obs[rows, first, 0] - qpos[:, 0],
+        "lateral_m": np.abs(obs[rows, first, 1] - qpos[:, 1]),
     }

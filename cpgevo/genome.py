@@ -119,10 +119,17 @@ def _check_genes(genes) -> None:
 def sample(key: jax.Array, n: int, bounds: GenomeBounds | None = None) -> jax.Array:
     """``n`` genomes uniform in the bounds, ``[n, 53]`` float32."""
     bounds = GenomeBounds() if bounds is None else bounds
+    return sample_in(key, n, bounds.low(), bounds.high())
+
+
+def sample_in(key: jax.Array, n: int, low, high) -> jax.Array:
+    """``n`` genomes uniform in ``[low[G], high[G]]``, ``[n, G]`` float32 (a
+    genome with evolved feedback gains has G > 53: ``RunConfig.gene_bounds``)."""
     if not isinstance(n, int | np.integer) or n < 1:
         raise ConfigError(f"n must be a positive integer, got {n!r}")
+    low, high = np.asarray(low, np.float32), np.asarray(high, np.float32)
     return jax.random.uniform(
-        key, (n, N_GENES), jnp.float32, minval=bounds.low(), maxval=bounds.high()
+        key, (n, low.shape[0]), jnp.float32, minval=low, maxval=high
     )
 
 
@@ -170,10 +177,19 @@ def paper_weights() -> np.ndarray:
 
 def load_genes(path) -> np.ndarray:
     """Read a genes file: a JSON list of 53 finite numbers, or an object with
-    a ``"genes"`` list (the ``best.json`` that ``cpgevo evolve`` writes).
+    a ``"genes"`` list (the ``best.json`` that ``cpgevo evolve`` writes; of a
+    run with evolved feedback gains, its 53 gait genes: :func:`load_gait`).
 
     Raises ``MissingPathError`` or ``InputFileError`` naming the file.
     """
+    return load_gait(path)[0]
+
+
+def load_gait(path) -> tuple[np.ndarray, str | None]:
+    """``(genes[53], feedback)``: a genes file's gait and, for the
+    ``best.json`` of a run with sensory feedback, the feedback spec with its
+    evolved gains set (``cpgevo.feedback``; None otherwise). Such a file has
+    ``53 + feedback_genes`` genes."""
     p = Path(path)
     if not p.is_file():
         raise MissingPathError(f"genes file not found: {path}")
@@ -181,17 +197,25 @@ def load_genes(path) -> np.ndarray:
         data = json.loads(p.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as err:
         raise InputFileError(f"{path}: not valid JSON ({err})") from None
+    spec, extra = None, 0
     if isinstance(data, dict):
         if "genes" not in data:
             raise InputFileError(f"{path}: a JSON object needs a 'genes' key")
+        spec, extra = data.get("feedback"), data.get("feedback_genes", 0)
+        if spec is not None and not isinstance(spec, str):
+            raise InputFileError(f"{path}: 'feedback' must be a string")
+        if not (isinstance(extra, int) and not isinstance(extra, bool) and extra >= 0):
+            raise InputFileError(f"{path}: 'feedback_genes' must be an integer >= 0")
         data = data["genes"]
     if not isinstance(data, list) or not all(
         isinstance(v, int | float) and not isinstance(v, bool) for v in data
     ):
         raise InputFileError(f"{path}: genes must be a JSON list of numbers")
-    if len(data) != N_GENES:
-        raise InputFileError(f"{path}: expected {N_GENES} genes, got {len(data)}")
+    if len(data) != N_GENES + extra:
+        raise InputFileError(
+            f"{path}: expected {N_GENES + extra} genes, got {len(data)}"
+        )
     genes = np.asarray(data, np.float32)
     if not np.all(np.isfinite(genes)):
         raise InputFileError(f"{path}: genes must be finite numbers")
-    return genes
+    return genes[:N_GENES], spec

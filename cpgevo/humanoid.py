@@ -329,6 +329,13 @@ class HumanoidEnv:
         gyro = data.sensordata[r.gyro_adr : r.gyro_adr + 3]
         return quat_to_tilt(quat), gyro
 
+    def sole_bottoms(self, data: mjx.Data) -> jax.Array:
+        """Heights ``[2]`` (m; left, right) of the soles' bottoms (the foot
+        boxes' centres less their half height) above the floor."""
+        r = self.robot
+        z = data.geom_xpos[jnp.asarray(r.foot_geoms), 2]
+        return z - jnp.float32(r.foot_half_size[2])
+
     def _fallen(self, data: mjx.Data) -> jax.Array:
         r = self.robot
         quat = data.sensordata[r.quat_adr : r.quat_adr + 4]
@@ -365,7 +372,9 @@ class HumanoidEnv:
         osc_params = self.osc_params
         if self._feedback is not None:
             tilt, gyro = self.sensors(state.data)
-            u = self._feedback @ feedback.signals(tilt, gyro)
+            u = self._feedback @ feedback.signals(
+                tilt, gyro, self.sole_bottoms(state.data)
+            )
             osc_params = osc_params.replace(tonic=osc_params.tonic + u)
         legs = Controller(osc=osc_params, reading=self.config.reading,
                           feet=self.feet)  # fmt: skip

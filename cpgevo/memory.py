@@ -11,7 +11,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from cpgevo import config, genome
+from cpgevo import config
 from cpgevo.errors import ConfigError
 
 # What a run holds per genome, measured once on XLA:CPU (the compiled programs'
@@ -63,7 +63,7 @@ WALK3D_BYTES_PER_STEP = 1400
 def _memory_need(cfg: config.RunConfig, n_runs: int, n: int) -> int:
     """Estimated peak bytes of a run (or sweep of ``n_runs``) of population n:
     the larger of the initial evaluation and a chunk."""
-    state = (genome.N_GENES + 1 + len(cfg.term_names)) * 4  # genes, fitness, terms
+    state = (cfg.n_genes + 1 + len(cfg.term_names)) * 4  # genes, fitness, terms
     k = cfg.evolution.children
     if cfg.physics is not None and cfg.physics.three_d:
         # K walks of T steps per genome; the initial population is evaluated

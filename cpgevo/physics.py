@@ -48,6 +48,13 @@ class PhysicsConfig:
             ``"worst"``.
         fall_weight, progress_weight: weights of the survival and the forward
             progress terms (module docstring).
+        feedback: sensory feedback into the oscillator during the 3-D walks
+            (``cpgevo.feedback`` spec, e.g. ``"roll:hip_roll:evolve"``;
+            ``"none"``, the paper, by default). A gain ``evolve`` is a gene:
+            the genome grows by one gene per such term, after the 53
+            (``cpgevo.closedloop``). 3-D only: the planar walker has no
+            dynamics, its feedback signals are zero.
+        feedback_gain_max: upper bound of an evolved gain (the lower is 0).
     """
 
     kind: str = "planar"
@@ -59,6 +66,8 @@ class PhysicsConfig:
     aggregate: str = "mean"
     fall_weight: float = 1.0
     progress_weight: float = 0.2
+    feedback: str = "none"
+    feedback_gain_max: float = 2.0
 
     def __post_init__(self):
         for name, valid in (("kind", KINDS), ("impl", IMPLS),
@@ -84,6 +93,21 @@ class PhysicsConfig:
                 raise ConfigError(
                     f"physics.{name} must be finite and >= 0, got {value}"
                 )
+        if not isinstance(self.feedback, str):
+            raise ConfigError(
+                f"physics.feedback must be a string, got {self.feedback!r}"
+            )
+        fb = self.feedback_config  # validates the spec
+        if fb.terms and not self.three_d:
+            raise ConfigError(
+                'physics.feedback needs kind = "mjx": the planar walker has no '
+                "dynamics (its trunk never tilts), so its feedback signals are zero"
+            )
+        g = self.feedback_gain_max
+        if not (np.isfinite(g) and g > 0):
+            raise ConfigError(
+                f"physics.feedback_gain_max must be finite and > 0, got {g}"
+            )
 
     @property
     def n_steps(self) -> int:
@@ -92,6 +116,18 @@ class PhysicsConfig:
     @property
     def three_d(self) -> bool:
         return self.kind == "mjx"
+
+    @property
+    def feedback_config(self):
+        """The parsed ``feedback`` (a ``cpgevo.feedback.FeedbackConfig``)."""
+        from cpgevo import feedback
+
+        return feedback.parse(self.feedback, evolve=True)
+
+    @property
+    def n_feedback_genes(self) -> int:
+        """Genes after the 53: one per evolved feedback gain."""
+        return len(self.feedback_config.evolved)
 
 
 def term_names(physics: PhysicsConfig | None) -> tuple[str, ...]:

@@ -37,11 +37,15 @@ DISTANCE_WEIGHT = 0.2  # of the forward term in fitness_3d
 # in cpgevo.screen (`cpgevo screen`); this script adds the 3-D refinement.
 
 
-def robustness(genes, seconds: float, n: int, noise: float, seed: int = 0) -> dict:
+def robustness(genes, seconds: float, n: int, noise: float, seed: int = 0,
+               fb=None) -> dict:  # fmt: skip
     """The genome from ``n`` perturbed starts: ``init_noise = noise`` rad on
-    every joint at each reset (the env's own option), arms at 0. Returns the
-    per-robot metrics and their summary."""
+    every joint at each reset (the env's own option), arms at 0, with
+    sensory feedback ``fb`` (a ``feedback.FeedbackConfig``, none if None).
+    Returns the per-robot metrics and their summary."""
     cfg = humanoid.default_config().replace(init_noise=float(noise))
+    if fb is not None:
+        cfg = cfg.replace(feedback=fb)
     f, s = make_evaluator(seconds, cfg, keyed=True)
     g = jnp.tile(jnp.asarray(genes, jnp.float32), (n, 1))
     keys = jax.random.split(jax.random.key(seed), n)

@@ -301,7 +301,7 @@ def primary_lock(run_dir: Path, setup: Callable[[], Any]):
 def state_spec(cfg: config.RunConfig, n_runs: int | None) -> dict[str, list]:
     """Expected checkpoint shapes, so a run folder of another layout is refused."""
     lead = [] if n_runs is None else [n_runs]
-    n, g, t = cfg.evolution.population, genome.N_GENES, len(cfg.term_names)
+    n, g, t = cfg.evolution.population, cfg.n_genes, len(cfg.term_names)
     key_shape = list(jax.random.key_data(jax.random.key(0)).shape)
     return {
         "fitness": [lead + [n], "<f4"],
@@ -361,13 +361,19 @@ def seed_population(
     """The ``n`` best genomes of run folder ``src``'s newest good checkpoint
     (``--init-from``), best first, and what ``config.json`` records of them.
 
+    ``bounds`` is the run's ``(low[G], high[G])`` (``RunConfig.gene_bounds``).
     A source with fewer than ``n`` genomes gives all of them; the rest are
-    drawn uniformly within ``bounds`` (``genome.sample`` with a key from
-    ``seed``). The source must be a single run (a sweep's runs share one
-    stacked checkpoint: seed from one run) with genomes of this cpgevo's
-    length. Raises ``MissingPathError`` / ``ConfigError`` (one line) before
-    anything is written.
+    drawn uniformly within the bounds (``genome.sample_in`` with a key from
+    ``seed``). A source of 53 genes seeds a run with evolved feedback gains
+    (G > 53): its gaits are taken with every gain at 0 (each walks as it did,
+    open loop; mutation moves the gains from there); a source with gains
+    seeds a run without them by its 53 gait genes. The
+    source must be a single run (a sweep's runs share one stacked
+    checkpoint: seed from one run). Raises ``MissingPathError`` /
+    ``ConfigError`` (one line) before anything is written.
     """
+    low, high = (np.asarray(b, np.float32) for b in bounds)
+    g_run = low.shape[0]
     if not src.is_dir():
         raise MissingPathError(f"--init-from: run folder not found: {src}")
     if not (src / CONFIG_FILE).is_file():
@@ -390,20 +396,21 @@ def seed_population(
         raise ConfigError(f"--init-from: {err}") from None
     genes = np.asarray(tree.get("genes"), np.float32)
     fit = np.asarray(tree.get("fitness"), np.float32)
-    if (
-        genes.ndim != 2
-        or genes.shape[1] != genome.N_GENES
-        or fit.shape != (genes.shape[0],)
-    ):
+    g_src = genes.shape[1] if genes.ndim == 2 else -1
+    fits = g_src == g_run or (min(g_src, g_run) == genome.N_GENES)
+    if genes.ndim != 2 or not fits or fit.shape != (genes.shape[0],):
         raise ConfigError(
             f"--init-from: {src}'s genomes have shape {list(genes.shape)}; this "
-            f"run's have {genome.N_GENES} genes"
+            f"run's have {g_run} genes"
         )
     order = np.argsort(fit, kind="stable")
     take = min(n, len(genes))
-    out = genes[order[:take]]
+    out = genes[order[:take], : min(g_src, g_run)]
+    key_fill = jax.random.key(seed)
+    if g_run > g_src:  # the feedback gains start at 0: the source's gaits
+        out = np.concatenate([out, np.zeros((take, g_run - g_src), np.float32)], axis=1)
     if take < n:
-        fill = genome.sample(jax.random.key(seed), n - take, bounds)
+        fill = genome.sample_in(key_fill, n - take, low, high)
         out = np.concatenate([out, np.asarray(fill, np.float32)])
     record_out = {
         "path": str(src.resolve()),
@@ -412,4 +419,6 @@ def seed_population(
         "sampled": int(n - take),
         "source_best_fitness": float(fit[order[0]]),
     }
+    if g_src != g_run:
+        record_out["source_genes"] = int(g_src)
     return out, record_out

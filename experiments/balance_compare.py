@@ -8,6 +8,8 @@ hips, feedback only, feedback + learner). Writes ``comparison.md`` / ``.json``
 and each run's ``balance`` outputs (Figs. 10-11) under ``--out``.
 
     python experiments/balance_compare.py --quick-run runs/quick0 --out runs/compare
+    python experiments/balance_compare.py --quick-run runs/quick0 \
+        --feedback-run runs/quick0-3d-fb --gaits feedback_best --out runs/compare_fb
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ import time
 from pathlib import Path
 
 from cpgevo import balance_compare as bc
-from cpgevo import feedback, jaxcache
+from cpgevo import feedback, genome, jaxcache
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_FEEDBACK = "roll:hip_roll:1"  # chosen from the sweep in docs/balance.md
@@ -27,6 +29,11 @@ DEFAULT_FEEDBACK = "roll:hip_roll:1"  # chosen from the sweep in docs/balance.md
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--quick-run", required=True, help="a quick run folder (best.json)")
+    p.add_argument(
+        "--feedback-run",
+        help="a 3-D run that evolved feedback gains (its best.json): the gait "
+        "'feedback_best', whose feedback settings use its own evolved gains",
+    )
     p.add_argument(
         "--paper-best",
         default=str(ROOT / "tests" / "fixtures" / "walking_genome.json"),
@@ -51,13 +58,25 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     fb = feedback.parse(args.feedback)
     gaits = {
-        "table_iv": ("Table IV (reading section3a)", "paper"),
-        "paper_best": ("paper preset's best", args.paper_best),
-        "quick_best": ("quick run's best", str(Path(args.quick_run) / "best.json")),
+        "table_iv": ("Table IV (reading section3a)", "paper", fb),
+        "paper_best": ("paper preset's best", args.paper_best, fb),
+        "quick_best": ("quick run's best", str(Path(args.quick_run) / "best.json"), fb),
     }
+    if args.feedback_run:
+        best = str(Path(args.feedback_run) / "best.json")
+        _, spec = genome.load_gait(best)
+        if spec is None:
+            raise SystemExit(f"--feedback-run: {best} has no evolved feedback")
+        label = f"3-D run's best with its evolved feedback ({spec})"
+        gaits["feedback_best"] = (label, best, feedback.parse(spec))
+    unknown = [g for g in args.gaits if g not in gaits]
+    if unknown:
+        raise SystemExit(
+            f"--gaits: unknown {', '.join(unknown)} (of {', '.join(gaits)})"
+        )
     if args.sweep:
         for key in args.gaits:
-            label, genes = gaits[key]
+            label, genes, _ = gaits[key]
             print(f"{label}, feedback alone, {args.robots} robots x {args.seconds} s")
             print("| feedback | falls (mean) | never fell | first fall, median (s) |")
             print("| --- | --- | --- | --- |")
@@ -71,15 +90,16 @@ def main(argv=None) -> int:
         return 0
     results, t0 = {}, time.time()
     for key in args.gaits:
-        label, genes = gaits[key]
+        label, genes, gait_fb = gaits[key]
         print(f"{label}: {genes}", file=sys.stderr)
         summaries = bc.run_gait(
-            Path(args.out) / key, genes, fb, args.seconds, args.robots,
+            Path(args.out) / key, genes, gait_fb, args.seconds, args.robots,
             args.init_noise, args.seed, progress=True,
         )  # fmt: skip
         results[label] = bc.gait_stats(summaries)
     meta = {
-        "feedback": fb.describe(), "seconds": args.seconds, "robots": args.robots,
+        "feedback": {gaits[k][0]: gaits[k][2].describe() for k in args.gaits},
+        "seconds": args.seconds, "robots": args.robots,
         "init_noise": args.init_noise, "seed": args.seed,
         "wall_s": round(time.time() - t0, 1),
     }  # fmt: skip

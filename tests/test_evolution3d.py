@@ -18,15 +18,19 @@ import pytest
 
 from cpgevo import (
     artifacts,
+    balance_run,
     checkpoint,
     cli,
     config,
     evolution,
+    feedback,
     fitness,
     fitness3d,
+    genome,
     physics,
     runfolder,
     screen,
+    walk3d,
 )
 from cpgevo.errors import ConfigError, MissingPathError
 
@@ -71,11 +75,11 @@ def test_c_walks_are_screen_c_walk(fixture_genes):
     fall (to the control cycle) and forward distance, from the standing start."""
     fc = fitness.default_config()
     ec = fitness3d.env_config(fc)
-    env = fitness3d._env(ec)
+    env = walk3d.env(ec)
     targets = screen.servo_targets(env, fixture_genes, 150)
     ref = screen.c_walk(env, targets)
     n = len(fixture_genes)
-    obs = fitness3d.c_physics(ec).run(
+    obs = walk3d.c_physics(ec).run(
         np.tile(env.robot.stand_qpos, (n, 1)), np.zeros((n, env.mj_model.nv)), targets
     )
     cos = np.cos(ec.fall_tilt)
@@ -119,7 +123,7 @@ def test_mjx_impl_agrees_with_c(fixture_genes):
 
 def test_starts_are_the_runs_own():
     ph = physics.PhysicsConfig(kind="mjx", starts=3, joint_noise=0.02, push=0.1)
-    robot = fitness3d._env(fitness3d.env_config(fitness.default_config())).robot
+    robot = walk3d.env(fitness3d.env_config(fitness.default_config())).robot
     q1, v1 = fitness3d.starts(ph, 5, robot)
     q2, v2 = fitness3d.starts(ph, 5, robot)
     q3, _ = fitness3d.starts(ph, 6, robot)
@@ -219,6 +223,73 @@ def test_3d_sweep(tmp_path):
     assert summary["term_names"] == list(physics.TERM_NAMES)
 
 
+# -- evolved feedback gains (beyond the paper) -----------------------------------------
+
+FB = "roll:hip_roll:evolve,contact:hip_pitch:evolve"
+
+
+@pytest.fixture(scope="module")
+def run_fb(tmp_path_factory, planar_run):
+    path = tmp_path_factory.mktemp("rfb") / "run"
+    cfg = tiny3d(physics={"feedback": FB})
+    evolution.evolve(cfg, path, init_from=planar_run, **quiet())
+    return path
+
+
+def test_feedback_genes_grow_the_genome_and_the_run_records_them(run_fb, planar_run):
+    record = json.loads((run_fb / "config.json").read_text())
+    assert record["config"]["physics"]["feedback"] == FB
+    assert record["init_from"]["source_genes"] == 53
+    # Seeded from a planar run: its best gaits, every gain at 0.
+    src = final_state(planar_run)
+    best6 = src["genes"][np.argsort(src["fitness"], kind="stable")[:6]]
+    gen0 = checkpoint.restore(run_fb / "checkpoints", step=0)[1]
+    assert gen0["genes"].shape == (6, 55)
+    np.testing.assert_array_equal(gen0["genes"][:, :53], best6)
+    np.testing.assert_array_equal(gen0["genes"][:, 53:], 0.0)
+    gains = final_state(run_fb)["genes"][:, 53:]
+    assert np.all((gains >= 0) & (gains <= 2.0)) and np.any(gains > 0)
+    best = json.loads((run_fb / "best.json").read_text())
+    assert len(best["genes"]) == 55 and best["feedback_genes"] == 2
+    want = feedback.parse(FB, evolve=True).with_gains(best["genes"][53:])
+    got = feedback.parse(best["feedback"])
+    for (s1, j1, g1), (s2, j2, g2) in zip(got.terms, want.terms, strict=True):
+        assert (s1, j1) == (s2, j2) and g1 == pytest.approx(g2, rel=1e-5)
+    check = json.loads((run_fb / "walk_check.json").read_text())
+    assert check["physics"].endswith("feedback " + best["feedback"])
+    genes, spec = genome.load_gait(run_fb / "best.json")
+    np.testing.assert_array_equal(genes, np.float32(best["genes"][:53]))
+    assert spec == best["feedback"]
+    assert "feedback " + best["feedback"] in artifacts.describe(run_fb)
+
+
+def test_feedback_run_resume_equals_uninterrupted(tmp_path, run_fb, planar_run):
+    part = tmp_path / "part"
+    cfg = tiny3d(physics={"feedback": FB})
+    evolution.evolve(cfg, part, init_from=planar_run, until=2, **quiet())
+    assert evolution.resume(part, **quiet()).status == "finished"
+    a, b = final_state(run_fb), final_state(part)
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+
+
+def test_balance_walks_a_gait_with_its_evolved_feedback(run_fb, monkeypatch, tmp_path):
+    """cpgevo balance on a feedback run's best.json uses its evolved gains,
+    unless feedback is given (then the given one, even none)."""
+    seen = []
+
+    def stop(genes, seconds, rates, seed, env_config, *a, **kw):
+        seen.append((genes.shape, env_config.feedback.describe()))
+        raise RuntimeError("stop")
+
+    monkeypatch.setattr(balance_run, "simulate", stop)
+    spec = json.loads((run_fb / "best.json").read_text())["feedback"]
+    for kw in ({}, {"gait_feedback": False}):
+        with pytest.raises(RuntimeError):
+            balance_run.run_balance(tmp_path / "b", run_dir=run_fb, video=False, **kw)
+    assert seen == [((53,), spec), ((53,), "none")]
+
+
 def test_a_run_from_before_physics_resumes(tmp_path, planar_run):
     """A config.json without a [physics] section (written before it existed)
     is a planar run and resumes as one."""
@@ -260,6 +331,10 @@ def test_presets_and_experiment_configs_load():
         ({"seconds": 0.05}, "longer than the warm-up"),
         ({"impl": "warp"}, "physics.impl must be one of"),
         ({"joint_noise": -0.1}, "physics.joint_noise must be finite and >= 0"),
+        ({"feedback": "yaw:hip_roll:evolve"}, "unknown signal 'yaw'"),
+        ({"feedback": "roll:hip_roll:-1"}, "must be a finite number >= 0"),
+        ({"feedback": 3}, "physics.feedback: expected a string"),
+        ({"feedback_gain_max": 0.0}, "feedback_gain_max must be finite and > 0"),
     ],
 )
 def test_bad_physics_config(section, message):
@@ -288,9 +363,20 @@ def test_init_from_bad_sources(tmp_path, planar_run):
 
 
 def test_init_from_fills_a_small_source(planar_run):
-    bounds = config.preset("quick").bounds
+    bounds = config.preset("quick").gene_bounds()
     genes, rec = runfolder.seed_population(planar_run, 14, bounds, 0)
     assert genes.shape == (14, 53) and (rec["taken"], rec["sampled"]) == (10, 4)
+    # With two evolved gains: 10 gaits at gain 0, 4 drawn whole in the bounds.
+    low, high = tiny3d(physics={"feedback": FB}).gene_bounds()
+    genes, rec = runfolder.seed_population(planar_run, 14, (low, high), 0)
+    assert genes.shape == (14, 55) and rec["source_genes"] == 53
+    assert np.all(genes[:10, 53:] == 0) and np.all(genes[10:, 53:] > 0)
+    assert np.all((genes >= low) & (genes <= high))
+
+
+def test_feedback_needs_3d_physics():
+    with pytest.raises(ConfigError, match="planar walker has no dynamics"):
+        config.from_dict({"preset": "quick", "physics": {"feedback": FB}})
 
 
 def test_cli_bad_physics_is_one_line(tmp_path, capsys):
@@ -306,6 +392,18 @@ def test_cli_bad_physics_is_one_line(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--init-from" in err[0]
     assert not (tmp_path / "y").exists()
+    code = cli.main(["evolve", "--preset", "quick3d", "--feedback",
+                     "roll:hip_roll:lots", "--out", str(tmp_path / "z")])  # fmt: skip
+    assert code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "'lots' is not a number or 'evolve'" in err[0]
+    assert not (tmp_path / "z").exists()
+    code = cli.main(["balance", "--feedback", "roll:hip_roll:evolve",
+                     "--out", str(tmp_path / "w")])  # fmt: skip
+    assert code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "evolved gains are genes" in err[0]
+    assert not (tmp_path / "w").exists()
 
 
 # -- devices ---------------------------------------------------------------------------
@@ -319,20 +417,26 @@ DEVICES = textwrap.dedent(
     sys.path.insert(0, sys.argv[4])
     from test_evolution3d import tiny3d, quiet
     from cpgevo import checkpoint, evolution
-    cfg = tiny3d(evolution={"population": 7, "children": 4}, run={"devices": 0})
-    evolution.evolve(cfg, sys.argv[2], **quiet())
-    best = json.load(open(os.path.join(sys.argv[2], "best.json")))
-    tree = checkpoint.restore(os.path.join(sys.argv[2], "checkpoints"), step=0)[1]
-    print("RESULT " + json.dumps({"devices": jax.device_count(),
-          "fitness": best["fitness"], "genes": best["genes"],
-          "initial": tree["fitness"].tolist()}))
+    out = {"devices": jax.device_count()}
+    for name, fb in (("open", "none"), ("closed", "roll:hip_roll:evolve")):
+        cfg = tiny3d(evolution={"population": 7, "children": 4}, run={"devices": 0},
+                     physics={"feedback": fb})
+        path = os.path.join(sys.argv[2], name)
+        evolution.evolve(cfg, path, **quiet())
+        best = json.load(open(os.path.join(path, "best.json")))
+        tree = checkpoint.restore(os.path.join(path, "checkpoints"), step=0)[1]
+        out[name] = {"fitness": best["fitness"], "genes": best["genes"],
+                     "initial": tree["fitness"].tolist()}
+    print("RESULT " + json.dumps(out))
     """
 )
 
 
 def test_3d_run_on_one_and_four_devices(tmp_path):
-    """7 genomes and k = 4 children split over 4 forced devices: the same run.
-    The MuJoCo C walks are gathered into one host call (each row is computed
+    """7 genomes and k = 4 children split over 4 forced devices: the same run,
+    open loop and closed (an evolved feedback gain: MuJoCo C called from
+    inside the scan every cycle). The MuJoCo C walks are gathered into
+    one host call (each row is computed
     alone, in float64); the JAX scoring around them is partitioned and may
     round a float32 sum differently (measured: 3.5e-8 in a fitness of 0.038).
     A walk's physics is chaotic, so over longer horizons an ulp can grow into a
@@ -351,12 +455,14 @@ def test_3d_run_on_one_and_four_devices(tmp_path):
         line = [x for x in proc.stdout.splitlines() if x.startswith("RESULT ")][-1]
         out[n] = json.loads(line[len("RESULT ") :])
     assert (out[1]["devices"], out[4]["devices"]) == (1, 4)
-    np.testing.assert_allclose(out[1]["initial"], out[4]["initial"], rtol=1e-6)
-    # The SSGA's mutation rounds a fused multiply-add apart in the partitioned
-    # program (a few genes one ulp apart, as for the planar runs:
-    # test_sharding.py, docs/scaling.md).
-    np.testing.assert_allclose(out[1]["genes"], out[4]["genes"], rtol=0, atol=1e-6)
-    assert out[1]["fitness"] == pytest.approx(out[4]["fitness"], rel=1e-6)
+    for name in ("open", "closed"):  # open loop, and closed (feedback genes)
+        one, four = out[1][name], out[4][name]
+        np.testing.assert_allclose(one["initial"], four["initial"], rtol=1e-6)
+        # The SSGA's mutation rounds a fused multiply-add apart in the
+        # partitioned program (a few genes one ulp apart, as for the planar
+        # runs: test_sharding.py, docs/scaling.md).
+        np.testing.assert_allclose(one["genes"], four["genes"], rtol=0, atol=1e-6)
+        assert one["fitness"] == pytest.approx(four["fitness"], rel=1e-6)
 
 
 def test_c_physics_refuses_several_processes():

@@ -117,3 +117,24 @@ def test_cli_sigint_then_resume(tmp_path):
     )
     assert done.returncode == 0, done.stdout + done.stderr
     assert json.loads((out / "best.json").read_text())["generation"] == steps[-1] + 10
+
+
+def test_feedback_gains_tiny(capsys):
+    """experiments/feedback_gains.py: draw 0 is the gait alone (the open
+    loop's fitness), the table and the count print."""
+    import feedback_gains
+
+    from cpgevo import fitness3d, physics
+
+    genes = ROOT / "tests" / "fixtures" / "walking_genome_3d.json"
+    argv = ["--genes", str(genes), "--draws", "3", "--seconds", "0.5",
+            "--starts", "1", "--spec", "roll:hip_roll:evolve"]  # fmt: skip
+    assert feedback_gains.main(argv) == 0
+    out = capsys.readouterr().out
+    assert "3 draws x 1 starts x 0.5 s" in out and "draws with every start up" in out
+    first = next(line for line in out.splitlines() if line.startswith("| 0.000 |"))
+    plain = fitness3d.walk_metrics(
+        json.loads(genes.read_text())["genes"],
+        physics.PhysicsConfig(kind="mjx", impl="c", seconds=0.5, starts=1),
+    )
+    assert float(first.split("|")[2]) == pytest.approx(plain["fitness"][0], abs=2e-3)

@@ -55,7 +55,7 @@ def test_feedback_moves_the_com_against_the_lean(signal, joint, walking_genes):
     robot = load_robot()
     g = feedback.matrix(feedback.FeedbackConfig(((signal, joint, 1.0),)), robot,
                         gait.DEFAULT_READING)  # fmt: skip
-    s = np.zeros(4, np.float32)
+    s = np.zeros(len(feedback.SIGNALS), np.float32)
     s[feedback.SIGNALS.index(signal)] = 0.2
     geom = walker2d.geometry(robot)
 
@@ -64,7 +64,7 @@ def test_feedback_moves_the_com_against_the_lean(signal, joint, walking_genes):
         return np.asarray(k.com - k.sole.mean(axis=0))
 
     d = com_rel(_mean_pose(g, s, walking_genes)) - com_rel(
-        _mean_pose(g, np.zeros(4, np.float32), walking_genes)
+        _mean_pose(g, np.zeros(len(feedback.SIGNALS), np.float32), walking_genes)
     )
     if joint == "hip_roll":
         assert d[1] > 1e-4  # CoM to +y (left) for a lean to the right

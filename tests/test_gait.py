@@ -299,7 +299,13 @@ genome_in_bounds = st.tuples(
     arrays(
         np.float32,
         (genome.N_GAINS,),
-        elements=st.floats(BOUNDS.gain_min, BOUNDS.gain_max).map(np.float32),
+        # float32 bounds (0.8 is not one): arrays() refuses an element that
+        # rounds when stored.
+        elements=st.floats(
+            float(np.float32(BOUNDS.gain_min)),
+            float(np.float32(BOUNDS.gain_max)),
+            width=32,
+        ),
     ),
 ).map(lambda wg: np.clip(np.concatenate(wg), BOUNDS.low(), BOUNDS.high()))
 outputs = arrays(np.float32, (16, 12), elements=st.floats(0.0, 2.0, width=32))

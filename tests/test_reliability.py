@@ -432,10 +432,10 @@ def test_real_write_failure_is_one_line_and_resumable(reference, tmp_path):
     cfg.write_text(TINY_TOML.replace("log_every = 4", f"log_every = {TOTAL}"))
     # The compile cache is read but never written under the limit (an entry
     # cut at LIMIT would poison it): nothing is big enough to be stored.
-    # LIMIT lets config.json (1244 bytes with the [physics] section) through
-    # and stops the first checkpoint (orbax's _METADATA alone is 1319 bytes,
-    # its smallest data file 1296).
-    limit = 1264
+    # LIMIT lets config.json (1296 bytes with the [physics] section and its
+    # feedback keys) through and stops the first checkpoint (orbax's
+    # _METADATA alone is 1319 bytes, its largest data file 1874; measured).
+    limit = 1306
     cache = Path(
         os.environ.get("CPGEVO_JAX_CACHE", Path.home() / ".cache" / "cpgevo" / "jax")
     )
