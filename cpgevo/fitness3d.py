@@ -333,8 +333,8 @@ def check_walk(
 def _closed_first_fall(genes, seconds, cfg, noise=0.0, seed=0, *, fb):
     """``screen.c_first_fall`` with feedback ``fb``: the same starts (the
     ``stand`` keyframe plus ``noise`` rad on every joint, a NumPy stream per
-    robot from ``seed``), closed-loop walks in MuJoCo C, stopped (scored) at
-    the first fall."""
+    robot from ``seed``; rounded to float32 as they enter JAX), closed-loop
+    walks in MuJoCo C, scored up to the first fall."""
     env = walk3d.env(cfg)
     r = env.robot
     genes = np.atleast_2d(np.asarray(genes, np.float32))
