@@ -428,7 +428,9 @@ def evolve(
     seed_genes, seed_record = None, None
     if init_from is not None:
         seed_genes, seed_record = runfolder.seed_population(
-            Path(init_from), cfg.evolution.population, cfg.gene_bounds(),
+            Path(init_from),
+            cfg.evolution.population,
+            cfg.gene_bounds(),
             cfg.evolution.seed,
         )
         multihost.check_same("seed populations", seed_record)
