@@ -66,7 +66,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cpgevo import feedback, fitness, genome, humanoid, walk3d, walker2d
+from cpgevo import feedback, fitness, genome, humanoid, screen, walk3d, walker2d
 from cpgevo.controller import Controller
 from cpgevo.errors import ConfigError
 from cpgevo.oscillator import CONTROL_PERIOD_S
@@ -294,22 +294,20 @@ def check_walk(
     the time up (m/s). With feedback ``fb`` (every gain set) the walks run
     closed-loop in MuJoCo C (``walk3d.closed_loop``) from the same starts;
     ``genes`` are then the 53 of the gait."""
-    from cpgevo import screen
-
     fconfig = fitness.default_config() if fconfig is None else fconfig
     cfg = env_config(fconfig)
     genes = np.asarray(genes, np.float32).reshape(1, -1)
-    if fb is not None and fb.on:
-        walk = functools.partial(_closed_first_fall, fb=fb)
-    else:
-        walk = screen.c_first_fall
+    closed = fb is not None and fb.on
+    walk = (
+        functools.partial(_closed_first_fall, fb=fb) if closed else screen.c_first_fall
+    )
     stand = walk(genes, standing_s, cfg)
     pert = walk(np.repeat(genes, n_perturbed, 0), perturbed_s, cfg, noise, seed)
     up = ~pert["fell"]
     speed = pert["forward_m"] / pert["first_fall_s"]
     return {
         "physics": "MuJoCo C (float64), arms at 0"
-        + ("" if walk is screen.c_first_fall else f", feedback {fb.describe()}"),
+        + (f", feedback {fb.describe()}" if closed else ""),
         "standing": {
             "seconds": standing_s,
             "first_fall_s": float(stand["first_fall_s"][0]),
@@ -339,12 +337,7 @@ def _closed_first_fall(genes, seconds, cfg, noise=0.0, seed=0, *, fb):
     r = env.robot
     genes = np.atleast_2d(np.asarray(genes, np.float32))
     n, t = len(genes), round(seconds / DT)
-    joints = np.concatenate([r.leg_qpos_adr, r.arm_qpos_adr])
-    qpos = np.tile(r.stand_qpos, (n, 1))
-    if noise > 0:
-        for i in range(n):
-            rng = np.random.default_rng([seed, i])
-            qpos[i, joints] += noise * rng.standard_normal(len(joints))
+    qpos = screen.perturbed_stands(r, n, noise, seed)
     G = np.broadcast_to(
         feedback.matrix(fb, r, cfg.reading), (n, 12, len(feedback.SIGNALS))
     )

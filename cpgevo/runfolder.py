@@ -406,11 +406,10 @@ def seed_population(
     order = np.argsort(fit, kind="stable")
     take = min(n, len(genes))
     out = genes[order[:take], : min(g_src, g_run)]
-    key_fill = jax.random.key(seed)
     if g_run > g_src:  # the feedback gains start at 0: the source's gaits
         out = np.concatenate([out, np.zeros((take, g_run - g_src), np.float32)], axis=1)
     if take < n:
-        fill = genome.sample_in(key_fill, n - take, low, high)
+        fill = genome.sample_in(jax.random.key(seed), n - take, low, high)
         out = np.concatenate([out, np.asarray(fill, np.float32)])
     record_out = {
         "path": str(src.resolve()),

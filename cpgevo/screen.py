@@ -313,6 +313,19 @@ def c_first_fall(
     return c_walk(env, targets, noise, seed)
 
 
+def perturbed_stands(robot, n: int, noise: float = 0.0, seed: int = 0) -> np.ndarray:
+    """``qpos[n, nq]``: the ``stand`` keyframe plus, with ``noise > 0``,
+    Gaussian noise of that many rad on every leg and arm joint (robot ``i``
+    from the NumPy stream ``[seed, i]``): the starts of :func:`c_walk`."""
+    qpos = np.tile(np.asarray(robot.stand_qpos, np.float64), (n, 1))
+    if noise > 0:
+        joints = np.concatenate([robot.leg_qpos_adr, robot.arm_qpos_adr])
+        for i in range(n):
+            rng = np.random.default_rng([seed, i])
+            qpos[i, joints] += noise * rng.standard_normal(len(joints))
+    return qpos
+
+
 def c_walk(env: humanoid.HumanoidEnv, targets, noise: float = 0.0, seed: int = 0):
     """MuJoCo C walks of given leg servo targets ``[N, T, 12]`` (arms at 0),
     stopped at the first fall; what :func:`c_first_fall` returns."""
@@ -322,17 +335,14 @@ def c_walk(env: humanoid.HumanoidEnv, targets, noise: float = 0.0, seed: int = 0
     m = env.make_mj_model(cfg, r)
     d = mujoco.MjData(m)
     cos_tilt = np.cos(cfg.fall_tilt)
-    joints = np.concatenate([r.leg_qpos_adr, r.arm_qpos_adr])
+    qpos0 = perturbed_stands(r, len(targets), noise, seed)
     out = {
         k: np.zeros(len(targets)) for k in ("first_fall_s", "forward_m", "lateral_m")
     }
     out["fell"] = np.zeros(len(targets), bool)
     for i in range(len(targets)):
         mujoco.mj_resetData(m, d)
-        d.qpos[:] = r.stand_qpos
-        if noise > 0:
-            rng = np.random.default_rng([seed, i])
-            d.qpos[joints] += noise * rng.standard_normal(len(joints))
+        d.qpos[:] = qpos0[i]
         mujoco.mj_forward(m, d)
         start = d.qpos[:2].copy()
         t_fall, fell = n * DT, False

@@ -345,8 +345,8 @@ def _mjx_obs(env: humanoid.HumanoidEnv, d):
             d.geom_xpos[feet[1]],
         ]
     )
-    soles = d.geom_xpos[feet, 2] - jnp.float32(r.foot_half_size[2])
-    senses = jnp.concatenate([quat, d.sensordata[r.gyro_adr : r.gyro_adr + 3], soles])
+    gyro = d.sensordata[r.gyro_adr : r.gyro_adr + 3]
+    senses = jnp.concatenate([quat, gyro, env.sole_bottoms(d)])
     return obs, senses
 
 
