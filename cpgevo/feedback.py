@@ -117,10 +117,13 @@ class FeedbackConfig:
         return FeedbackConfig(tuple(terms))
 
     def describe(self) -> str:
+        """The spec, parseable: 9 significant digits keep an evolved float32
+        gain exact through best.json (``format(g, "g")``'s 6 did not, and a
+        walk in 3-D can turn on the last digit)."""
         if not self.terms:
             return "none"
         return ",".join(
-            f"{s}:{j}:{'evolve' if g is None else format(g, 'g')}"
+            f"{s}:{j}:{'evolve' if g is None else format(g, '.9g')}"
             for s, j, g in self.terms
         )
 

@@ -254,7 +254,7 @@ def test_feedback_genes_grow_the_genome_and_the_run_records_them(run_fb, planar_
     want = feedback.parse(FB, evolve=True).with_gains(best["genes"][53:])
     got = feedback.parse(best["feedback"])
     for (s1, j1, g1), (s2, j2, g2) in zip(got.terms, want.terms, strict=True):
-        assert (s1, j1) == (s2, j2) and g1 == pytest.approx(g2, rel=1e-5)
+        assert (s1, j1) == (s2, j2) and np.float32(g1) == np.float32(g2)
     check = json.loads((run_fb / "walk_check.json").read_text())
     assert check["physics"].endswith("feedback " + best["feedback"])
     genes, spec = genome.load_gait(run_fb / "best.json")
