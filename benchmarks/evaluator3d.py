@@ -6,8 +6,9 @@ project's model and physics options, control steps/s (one step = 0.01 s =
 ``n_substeps`` physics steps), medians of ``--repeats`` timed calls after a
 warm-up:
 
-* ``rollout``: ``mujoco.rollout`` alone, controls given, on as many threads
-  as this process may use (the baseline, measured in the same run);
+* ``rollout``: ``mujoco.rollout`` alone (``walk3d.CPhysics.rollout``, the
+  backend's one call of it), controls given, on as many threads as this
+  process may use (the baseline, measured in the same run);
 * ``evaluator C``: the whole jitted 3-D evaluator with ``impl = "c"``
   (oscillator and servo targets in JAX, one ``jax.pure_callback`` running
   ``mujoco.rollout`` over the batch, the fitness scored in JAX);
@@ -37,12 +38,10 @@ from cpgevo import jaxcache
 jaxcache.setup()
 
 import jax.numpy as jnp  # noqa: E402
-import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
-from mujoco import rollout as mj_rollout  # noqa: E402
 
 from benchmarks.humanoid import _median_time as _median  # noqa: E402
-from cpgevo import fitness, fitness3d, oscillator, physics, screen, walk3d  # noqa: E402
+from cpgevo import fitness, fitness3d, oscillator, physics, walk3d  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 FIXTURE = ROOT / "tests" / "fixtures" / "walking_genome_3d.json"
@@ -54,8 +53,7 @@ def measure(batches=(1, 16, 64, 256), n_steps=100, repeats=3, mjx=True) -> dict:
     ec = fitness3d.env_config(fc)
     env = walk3d.env(ec)
     cphys = walk3d.c_physics(ec)
-    m, n_sub = cphys.model, ec.n_substeps
-    targets1 = screen.servo_targets(env, genes[None], n_steps)[0]
+    targets1 = walk3d.servo_targets(env, genes[None], n_steps)[0]
     params, osc = fitness.default_params(), oscillator.default_params()
     seconds = n_steps * 0.01
     fc_short = fitness.FitnessConfig(warmup_steps=min(fc.warmup_steps, n_steps // 2))
@@ -64,14 +62,11 @@ def measure(batches=(1, 16, 64, 256), n_steps=100, repeats=3, mjx=True) -> dict:
         row = {"batch": b, "steps": n_steps}
         # Baseline: mujoco.rollout, physics only, controls given.
         q0 = np.tile(env.robot.stand_qpos, (b, 1))
-        state0 = cphys.initial_state(q0, np.zeros((b, m.nv)))
-        ctrl = np.zeros((b, n_steps, m.nu))
+        v0 = np.zeros((b, cphys.model.nv))
+        ctrl = np.zeros((b, n_steps, cphys.model.nu))
         ctrl[:, :, env.robot.leg_actuator] = targets1
-        ctrl = np.repeat(ctrl, n_sub, axis=1)
-        datas = [mujoco.MjData(m) for _ in range(cphys.threads)]
-        with mj_rollout.Rollout(nthread=cphys.threads) as pool:
-            pool.rollout(m, datas, state0, ctrl)
-            t = _median(lambda: pool.rollout(m, datas, state0, ctrl), repeats)  # noqa: B023
+        cphys.rollout(q0, v0, ctrl)
+        t = _median(lambda: cphys.rollout(q0, v0, ctrl), repeats)  # noqa: B023
         row["rollout"] = b * n_steps / t
         # The evaluator, C physics.
         g = jnp.asarray(np.tile(genes, (b, 1)))

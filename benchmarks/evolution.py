@@ -2,9 +2,13 @@
 
 Measures, in one process on the same fitness and evaluation time T:
 
-- the jitted ``lax.scan`` chunk with k = 1 (the paper's SSGA) and with batched
-  k, in generations/s and children/s (medians over repeats, compile excluded
-  and reported apart);
+- the jitted ``lax.scan`` chunk with k = 1 (the paper's SSGA; its
+  ``[evolution] speculative`` batches off and on) and with batched k, in
+  generations/s and children/s (medians over repeats, compile excluded and
+  reported apart);
+- the paper preset shortened to ``--spec-generations`` (N = 5000) with the
+  speculative k = 1 loop off and on, side by side, and whether both end in the
+  same state and best genome;
 - the initial population's batch evaluation (N = 5000 walks);
 - a straightforward numpy/Python SSGA (a Python loop over generations, numpy
   operators, one call of the jitted ``fitness.evaluate_population`` per
@@ -12,7 +16,7 @@ Measures, in one process on the same fitness and evaluation time T:
 - the paper preset's wall time (5000 initial walks + 30000 k = 1 generations):
   extrapolated from the measured parts, or measured end to end with ``--full``.
 
-    python benchmarks/evolution.py                 # about 1-2 minutes on 2 cores
+    python benchmarks/evolution.py                 # about 3-4 minutes on 2 cores
     python benchmarks/evolution.py --full          # plus the paper preset run
 """
 
@@ -41,7 +45,9 @@ def _median_time(fn, reps: int) -> float:
     return statistics.median(times)
 
 
-def _cfg(population: int, generations: int, children: int, chunk: int):
+def _cfg(
+    population: int, generations: int, children: int, chunk: int, speculative=True
+):
     cfg = config.preset("paper")
     return dataclasses.replace(
         cfg,
@@ -50,14 +56,15 @@ def _cfg(population: int, generations: int, children: int, chunk: int):
             population=population,
             generations=generations,
             children=children,
+            speculative=speculative,
         ),
         run=dataclasses.replace(cfg.run, chunk=chunk, checkpoint_every=chunk),
     )
 
 
-def bench_jax(population, children, chunk, reps):
+def bench_jax(population, children, chunk, reps, speculative=True):
     """Median generations/s of one jitted chunk; returns (gens/s, compile s)."""
-    cfg = _cfg(population, 30000, children, chunk)
+    cfg = _cfg(population, 30000, children, chunk, speculative)
     ev = evolution.default_evaluator()
     fp = evolution.fitness_params(cfg.fitness_params)
     init = evolution._initial_fn(cfg, ev, False)
@@ -73,6 +80,72 @@ def bench_jax(population, children, chunk, reps):
         state["rs"] = jax.block_until_ready(run(state["rs"], fp, stop)[0])
 
     return chunk / _median_time(once, reps), compile_s
+
+
+def bench_speculative(population, generations, widths, chunk=1000):
+    """The paper preset shortened to ``generations`` (same N and chunk), run
+    with ``evolution.speculative`` off and on at each batch width in
+    ``widths``, from the same initial population. Returns one dict per
+    setting (the first is off): generations/s, compile s, the final best
+    fitness, and whether the final state (population, fitness, terms, key,
+    snapshots) and the best genome equal the setting off's bit for bit."""
+    base = _cfg(population, generations, 1, chunk)
+    ev = evolution.default_evaluator()
+    fp = evolution.fitness_params(base.fitness_params)
+    rs0 = evolution._initial_fn(base, ev, False)(jax.random.key(0), fp)
+    jax.block_until_ready(rs0)
+    stop = jnp.int32(generations)
+    rows, ref = [], None
+    for width in (None, *widths):
+        spec = {"speculative": width is not None, "speculative_batch": width or 1}
+        cfg = dataclasses.replace(
+            base, evolution=dataclasses.replace(base.evolution, **spec)
+        )
+        t = time.perf_counter()
+        run = evolution._chunk_fn(cfg, ev, False).lower(rs0, fp, stop).compile()
+        compile_s = time.perf_counter() - t
+        rs = rs0
+        t = time.perf_counter()
+        for _ in range(-(-generations // chunk)):
+            rs = run(rs, fp, stop)[0]
+        jax.block_until_ready(rs)
+        gps = generations / (time.perf_counter() - t)
+        tree = evolution.state_to_tree(rs)
+        best = int(np.argmin(tree["fitness"]))
+        ref = ref or (tree, best)
+        rows.append(
+            {
+                "setting": "off" if width is None else f"on, B = {width}",
+                "generations_per_s": gps,
+                "compile_s": compile_s,
+                "best_fitness": float(tree["fitness"][best]),
+                "same_state": all(np.array_equal(tree[k], ref[0][k]) for k in tree),
+                "same_best_genome": np.array_equal(
+                    tree["genes"][best], ref[0]["genes"][ref[1]]
+                ),
+            }
+        )
+    return rows
+
+
+def speculative_markdown(rows, population, generations) -> str:
+    off = rows[0]["generations_per_s"]
+    out = [
+        f"paper preset shortened to {generations} generations (N = {population}, "
+        "k = 1, chunk 1000), `[evolution] speculative` off and on, same process:",
+        "",
+        "| setting | generations/s | vs off | best fitness | same state, genome |",
+        "| --- | ---: | ---: | ---: | --- |",
+    ]
+    for r in rows:
+        same = f"{'yes' if r['same_state'] else 'no'}, "
+        same += "yes" if r["same_best_genome"] else "no"
+        out.append(
+            f"| {r['setting']} | {r['generations_per_s']:,.1f} "
+            f"| {r['generations_per_s'] / off:.2f}x | {r['best_fitness']:.7g} "
+            f"| {same} |"
+        )
+    return "\n".join(out)
 
 
 def bench_initial(population, reps):
@@ -134,10 +207,22 @@ def main(argv=None) -> None:
     p.add_argument(
         "--numpy-generations", type=int, default=100, help="baseline gens per repeat"
     )
+    p.add_argument(
+        "--spec-generations",
+        type=int,
+        default=3000,
+        help="generations of the speculative on/off comparison (N = 5000; 0: skip)",
+    )
+    p.add_argument(
+        "--spec-widths",
+        default="16",
+        help="batch widths of the speculative comparison (comma-separated)",
+    )
     p.add_argument("--full", action="store_true", help="also run the paper preset")
     args = p.parse_args(argv)
     jaxcache.setup()
 
+    width = config.EvolutionConfig().speculative_batch
     fc = config.preset("paper").fitness
     n_walk = fc.warmup_steps + fc.n_steps
     print(
@@ -145,6 +230,7 @@ def main(argv=None) -> None:
         f"N = {args.population}; evaluation time T = {fc.n_steps} scored + "
         f"{fc.warmup_steps} warm-up = {n_walk} control steps of 0.01 s"
     )
+    k1_off, c1_off = bench_jax(args.population, 1, args.chunk, args.reps, False)
     k1, c1 = bench_jax(args.population, 1, args.chunk, args.reps)
     kb_chunk = max(args.chunk // args.children, 5)
     kb, cb = bench_jax(args.population, args.children, kb_chunk, args.reps)
@@ -153,7 +239,8 @@ def main(argv=None) -> None:
 
     rows = [
         ("numpy/Python SSGA, k = 1 (baseline)", base, 1, None),
-        ("jax scan chunk, k = 1", k1, 1, c1),
+        ("jax scan chunk, k = 1, speculative off", k1_off, 1, c1_off),
+        (f"jax scan chunk, k = 1, speculative B = {width}", k1, 1, c1),
         (f"jax scan chunk, k = {args.children}", kb, args.children, cb),
     ]
     print()
@@ -180,6 +267,10 @@ def main(argv=None) -> None:
         f"EXTRAPOLATED from the measured parts: {est:.0f} s with jax (compile "
         f"included) vs {est_np:.0f} s for the numpy/Python loop"
     )
+    if args.spec_generations:
+        widths = [int(w) for w in args.spec_widths.split(",")]
+        spec = bench_speculative(5000, args.spec_generations, widths)
+        print("\n" + speculative_markdown(spec, 5000, args.spec_generations))
     if args.full:
         wall = full_paper_run()
         print(f"paper preset MEASURED end to end (no figures): {wall:.0f} s")

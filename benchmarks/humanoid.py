@@ -6,8 +6,9 @@ the same physics options:
 * ``mjx env``: :func:`cpgevo.humanoid.make_rollout` — oscillator, gait, MJX
   physics, fall test and reset, metrics reduced in the scan;
 * ``mjx physics``: the MJX substeps alone, controls given;
-* ``C rollout``: ``mujoco.rollout`` (C, float64) with as many threads as
-  XLA:CPU uses (the CPU count), and with one thread.
+* ``C rollout``: ``mujoco.rollout`` (C, float64; ``walk3d.CPhysics.rollout``,
+  the backend's one call of it) with as many threads as XLA:CPU uses (the
+  CPU count), and with one thread.
 
 Control steps/s (one step = 0.01 s = ``n_substeps`` physics steps) are medians
 of ``--repeats`` timed calls after compiling; compile times are measured by
@@ -33,13 +34,9 @@ from cpgevo import jaxcache
 jaxcache.setup()
 
 import jax.numpy as jnp  # noqa: E402
-import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
-from mujoco import rollout as mj_rollout  # noqa: E402
 
-from cpgevo import humanoid  # noqa: E402
-
-STATE_SPEC = mujoco.mjtState.mjSTATE_FULLPHYSICS
+from cpgevo import humanoid, walk3d  # noqa: E402
 
 
 def squat_and_swing(env: humanoid.HumanoidEnv, n: int) -> np.ndarray:
@@ -75,28 +72,7 @@ def _compile(fn, *args):
 
 
 def _physics_fn(env):
-    def one(data, ctrls):
-        def body(d, u):
-            return env.physics(d, u), None
-
-        return jax.lax.scan(body, data, ctrls)[0].qpos
-
-    return jax.jit(jax.vmap(one))
-
-
-def _c_setup(env, batch, ctrl, nthread):
-    m = env.make_mj_model(env.config, env.robot)
-    d = mujoco.MjData(m)
-    d.qpos[:] = env.robot.stand_qpos
-    mujoco.mj_forward(m, d)
-    state0 = np.zeros(mujoco.mj_stateSize(m, STATE_SPEC))
-    mujoco.mj_getState(m, d, state0, STATE_SPEC)
-    # The control is held for n_substeps physics steps, as in MJX.
-    control = np.repeat(ctrl.astype(np.float64), env.config.n_substeps, axis=0)
-    datas = [mujoco.MjData(m) for _ in range(nthread)]
-    initial = np.tile(state0, (batch, 1))
-    controls = np.tile(control[None], (batch, 1, 1))
-    return m, datas, initial, controls
+    return jax.jit(jax.vmap(walk3d.mjx_ctrl_rollout(env)))
 
 
 def measure(
@@ -119,7 +95,7 @@ def measure(
             humanoid.make_rollout(env, n_steps), states, None
         )
         datas = jax.tree.map(
-            lambda x, b=batch: jnp.broadcast_to(x, (b,) + x.shape), env._stand_data
+            lambda x, b=batch: jnp.broadcast_to(x, (b,) + x.shape), env.stand_data
         )
         ctrls = jnp.broadcast_to(jnp.asarray(ctrl), (batch,) + ctrl.shape)
         phys_fn, phys_compile = _compile(_physics_fn(env), datas, ctrls)
@@ -135,11 +111,14 @@ def measure(
         t_phys = _median_time(lambda: phys_fn(datas, ctrls), repeats)  # noqa: B023
 
         c_times = {}
+        qpos0 = np.tile(env.robot.stand_qpos, (batch, 1))
+        qvel0 = np.zeros((batch, env.mj_model.nv))
+        controls = np.tile(ctrl[None].astype(np.float64), (batch, 1, 1))
         for threads in sorted({1, nthread}):
-            m, c_datas, initial, controls = _c_setup(env, batch, ctrl, threads)
-            mj_rollout.rollout(m, c_datas, initial, controls)  # warm-up
+            cphys = walk3d.CPhysics(env, threads=threads)
+            cphys.rollout(qpos0, qvel0, controls)  # warm-up
             c_times[threads] = _median_time(
-                lambda: mj_rollout.rollout(m, c_datas, initial, controls),  # noqa: B023
+                lambda: cphys.rollout(qpos0, qvel0, controls),  # noqa: B023
                 repeats,
             )
         steps = batch * n_steps
@@ -165,10 +144,8 @@ def accuracy(n_steps: int = 300) -> dict:
     """Largest MJX-vs-C differences over ``n_steps`` cycles of squats/swings."""
     env = humanoid.HumanoidEnv()
     ctrl = squat_and_swing(env, n_steps)
-    q_mjx = np.asarray(
-        humanoid.physics_rollout(env)(env._stand_data, jnp.asarray(ctrl))
-    )
-    q_c = humanoid.c_rollout(env, ctrl)
+    q_mjx = np.asarray(walk3d.mjx_ctrl_rollout(env)(env.stand_data, jnp.asarray(ctrl)))
+    q_c = walk3d.c_rollout(env, ctrl)
     return {
         "seconds": n_steps * 0.01,
         "torso_pos_err_m": float(np.abs(q_mjx[:, :3] - q_c[:, :3]).max()),

@@ -73,8 +73,10 @@ def load_gait(genes=None, run_dir=None) -> tuple[np.ndarray, str, str | None]:
     """:func:`load_genes` and the feedback spec a ``best.json`` carries (its
     evolved gains set, ``genome.load_gait``), or None."""
     if run_dir is not None:
-        path = Path(run_dir) / "best.json"
-        if not path.is_file():
+        from cpgevo import runfolder  # the run folder's one reader
+
+        path = runfolder.best_file(run_dir)
+        if path is None:
             raise MissingPathError(f"no best.json in run folder {run_dir}")
         arr, spec = genome.load_gait(path)
         return arr, str(path), spec

@@ -9,7 +9,6 @@ print one line and exit with code 2; ``--debug`` shows the traceback.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import difflib
 import os
 import sys
@@ -237,7 +236,7 @@ def _add_evolve(sub):
         "evolve",
         help="evolve the interconnection structure (the SSGA of Section III)",
         description="Run the steady-state GA of Eq. (14) on the 2-D walker's fitness "
-        "(Eqs. 8-13), or with --physics mjx on the 3-D humanoid's (beyond the paper: "
+        "(Eqs. 8-13), or with --physics 3d on the 3-D humanoid's (beyond the paper: "
         "cpgevo.fitness3d). Settings come from the preset, then --config, then the "
         "flags. "
         "Exit codes: 0 finished, 2 user error, 130 / 143 stopped by SIGINT / "
@@ -288,9 +287,12 @@ def _add_evolve(sub):
 def _add_physics(p):
     p.add_argument(
         "--physics",
-        choices=("planar", "mjx"),
-        help="physics.kind: planar (the paper's walker) or mjx (the 3-D humanoid, "
-        "MuJoCo C on a CPU; [physics] in --config for the rest) (default: preset)",
+        choices=("planar", "3d", "mjx"),
+        metavar="{planar,3d}",
+        help="physics.kind, the robot: planar (the paper's walker) or 3d (the 3-D "
+        "humanoid; its engine is physics.impl: MuJoCo C on a CPU, MJX on a GPU; "
+        "[physics] in --config for the rest); mjx, the old name, means 3d "
+        "(default: preset)",
     )
     p.add_argument(
         "--feedback",
@@ -419,15 +421,14 @@ def _add_sweep(sub):
 def _cmd_sweep(args):
     from cpgevo import artifacts, config, evolution, multihost
 
-    sweep = config.load_sweep(args.config)
-    flags = {
-        "run.devices": args.devices,
-        "physics.kind": args.physics,
-        "physics.feedback": args.feedback,
-    }
-    if any(v is not None for v in flags.values()):
-        base = config.with_overrides(sweep.base, **flags)
-        sweep = dataclasses.replace(sweep, base=base)
+    sweep = config.sweep_with_overrides(
+        config.load_sweep(args.config),
+        **{
+            "run.devices": args.devices,
+            "physics.kind": args.physics,
+            "physics.feedback": args.feedback,
+        },
+    )
     out = args.out or os.path.join("runs", f"sweep-{Path(args.config).stem}")
     result = evolution.run_sweep(sweep, out, progress=not args.no_progress, log=_log)
     if result.status == "finished" and multihost.is_primary():
@@ -695,10 +696,6 @@ def _cmd_connections(args):
 
     if not (0 < args.tolerance < 1):
         raise ConfigError(f"--tolerance must be in (0, 1), got {args.tolerance:g}")
-    if args.top_k is not None and args.top_k < 1:
-        raise ConfigError(f"--top-k must be >= 1, got {args.top_k}")
-    if args.top_k is not None and not args.dirs:
-        raise ConfigError("--top-k needs a RUN_DIR (it reads the final population)")
     if args.screen_3d and not (
         args.screen_seconds > 0 and math.isfinite(args.screen_seconds)
     ):
@@ -707,13 +704,9 @@ def _cmd_connections(args):
         )
     from cpgevo import connections_run
 
-    # Every input is read and checked before anything is computed or written.
-    sources = [
-        s for d in args.dirs for s in connections_run.load_sources(d, args.top_k)
-    ]
-    sources += [connections_run.genes_source(path) for path in args.genes or []]
-    if args.paper or not sources:
-        sources.append(connections_run.paper_source())
+    sources = connections_run.collect_sources(
+        args.dirs, args.genes or [], args.paper, args.top_k
+    )
     report = connections_run.analyse(
         sources,
         args.out,

@@ -14,7 +14,7 @@ TOML layout (every section and key optional; values override the preset)::
     [fitness]                   # cpgevo.fitness.FitnessConfig fields
     [fitness_params]            # cpgevo.fitness.FitnessWeights fields
     [oscillator]                # cpgevo.oscillator.OscillatorParams fields
-    [physics]                   # cpgevo.physics.PhysicsConfig: planar | mjx
+    [physics]                   # cpgevo.physics.PhysicsConfig: planar | 3d
     [[sweep.runs]]              # sweeps only: name + fitness_params overrides
 
 Every value is validated before anything is compiled: unknown keys (with the
@@ -64,6 +64,15 @@ class EvolutionConfig:
         alpha, beta: mutation scales of Eq. (14).
         r_max: upper bound of the crossover threshold r (0.5 in the paper).
         seed: PRNG seed of the run.
+        speculative: with children = 1, make and walk the children of the
+            coming generations as one batch and keep them while they are the
+            sequential run's (docs/evolution.md, "Speculative k = 1"): 2.5-3.6x
+            faster. Exact for a batch-independent fitness; the planar walker's
+            in-loop k = 1 walk rounds the ZMP term's last bit differently, so
+            off (the default) keeps today's results. No effect with
+            children > 1, in a sweep or a 3-D run.
+        speculative_batch: B, children per speculative batch (>= 1; at most
+            ``run.chunk`` of them are used).
     """
 
     population: int = 5000
@@ -73,6 +82,8 @@ class EvolutionConfig:
     beta: float = 0.01
     r_max: float = 0.5
     seed: int = 0
+    speculative: bool = False
+    speculative_batch: int = 16
 
 
 @dataclasses.dataclass(frozen=True)
@@ -163,6 +174,8 @@ class SweepConfig:
 RESUMABLE_CHANGES = (
     "preset",  # a label: the values below it are what count
     "evolution.generations",
+    "evolution.speculative",  # the same result for a batch-independent fitness
+    "evolution.speculative_batch",
     "run.checkpoint_every",
     "run.keep_checkpoints",
     "run.chunk",
@@ -248,7 +261,7 @@ def _preset_overrides(name: str) -> dict[str, dict[str, Any]]:
             },
             "run": {"checkpoint_every": 10, "chunk": 5, "log_every": 1},
             "fitness_params": stable,
-            "physics": {"kind": "mjx", "seconds": 8.0, "starts": 8},
+            "physics": {"kind": "3d", "seconds": 8.0, "starts": 8},
         }
     raise ConfigError(
         f"preset: unknown preset {name!r}{_suggest(name, PRESETS)}; "
@@ -387,6 +400,10 @@ def validate(cfg: RunConfig) -> RunConfig:
         _check(v >= 0, f"evolution.{name} must be >= 0, got {v}")
     _check(0 <= ev.r_max <= 1, f"evolution.r_max must be in [0, 1], got {ev.r_max}")
     _check(0 <= ev.seed < 2**32, f"evolution.seed must be in [0, 2**32), got {ev.seed}")
+    _check(
+        ev.speculative_batch >= 1,
+        f"evolution.speculative_batch must be >= 1, got {ev.speculative_batch}",
+    )
     _check(run.chunk >= 1, f"run.chunk must be >= 1, got {run.chunk}")
     _check(
         run.checkpoint_every >= 1 and run.checkpoint_every % run.chunk == 0,
@@ -502,6 +519,14 @@ def with_overrides(cfg: RunConfig, **flat: Any) -> RunConfig:
         section, key = dotted.split(".", 1) if "." in dotted else dotted.split("__", 1)
         nested.setdefault(section, {})[key] = value
     return from_dict({"preset": cfg.preset, **nested}, base=cfg)
+
+
+def sweep_with_overrides(sweep: SweepConfig, **flat: Any) -> SweepConfig:
+    """``with_overrides`` on a sweep's base config (its runs unchanged); the
+    sweep itself when every value is None."""
+    if all(v is None for v in flat.values()):
+        return sweep
+    return dataclasses.replace(sweep, base=with_overrides(sweep.base, **flat))
 
 
 def read_toml(path: str | Path) -> dict[str, Any]:

@@ -83,33 +83,21 @@ def genes_source(path) -> Source:
 
 
 def _read_config(run_dir: Path) -> tuple[dict, Any]:
-    from cpgevo import config, runfolder
+    from cpgevo import runfolder
 
-    path = run_dir / runfolder.CONFIG_FILE
-    if not run_dir.is_dir():
-        raise MissingPathError(f"run folder not found: {run_dir}")
-    if not path.is_file():
-        raise MissingPathError(f"{run_dir} is not a run folder (no {path.name})")
-    record = runfolder.read_json(path)
-    if not isinstance(record, dict) or not isinstance(record.get("config"), dict):
-        raise InputFileError(f"{path} is malformed (not a config.json of cpgevo)")
-    try:
-        cfg = config.from_dict(record["config"])
-    except (ConfigError, KeyError, TypeError) as err:
-        raise InputFileError(
-            f"{path} does not match this cpgevo's config: {err}"
-        ) from None
-    return record, cfg
+    return runfolder.read_config(run_dir)
 
 
-def _population(ckpt_dir: Path, member: int | None):
-    """``(genes[N, 53], fitness[N])`` of the newest good checkpoint, or None."""
-    from cpgevo import checkpoint
+def _population(run_dir: Path, member: int | None):
+    """``(genes[N, 53], fitness[N])`` of the newest good checkpoint of a run
+    (or of member ``member`` of a sweep folder), or None."""
+    from cpgevo import runfolder
 
-    if not checkpoint.list_steps(ckpt_dir):
+    pop = runfolder.read_population(run_dir)
+    if pop is None:
         return None
-    _, tree, _, _ = checkpoint.restore(ckpt_dir)
-    genes, fit = np.asarray(tree["genes"]), np.asarray(tree["fitness"])
+    genes, fit = pop.genes, pop.fitness
+    ckpt_dir = run_dir / runfolder.CHECKPOINTS
     if member is not None:
         if genes.ndim != 3 or member >= genes.shape[0]:
             raise CheckpointError(f"{ckpt_dir} does not hold sweep member {member}")
@@ -120,7 +108,7 @@ def _population(ckpt_dir: Path, member: int | None):
 
 
 def _sweep_checkpoint(member_dir: Path, record: dict):
-    """``(checkpoints folder, member index)`` of a sweep member: the population
+    """``(sweep folder, member index)`` of a sweep member: the population
     lives in its sweep's stacked checkpoint; ``(None, None)`` if not found."""
     from cpgevo import runfolder
 
@@ -131,22 +119,22 @@ def _sweep_checkpoint(member_dir: Path, record: dict):
         runs = runfolder.read_json(path).get("runs", [])
         names = [r.get("name") for r in runs if isinstance(r, dict)]
         if member_dir.name in names:
-            return sweep_dir / runfolder.CHECKPOINTS, names.index(member_dir.name)
+            return sweep_dir, names.index(member_dir.name)
     return None, None
 
 
 def _run_source(run_dir: Path, record: dict, cfg, top_k: int | None) -> Source:
     from cpgevo import evolution, runfolder
 
-    best = run_dir / runfolder.BEST_FILE
+    best = runfolder.best_file(run_dir)
     name = str(run_dir)
-    if top_k is None and best.is_file():
+    if top_k is None and best is not None:
         genes, labels = genome.load_genes(best)[None], [name]
     else:
-        ckpt, member = run_dir / runfolder.CHECKPOINTS, None
+        folder, member = run_dir, None
         if record.get("kind") == "sweep-member":
-            ckpt, member = _sweep_checkpoint(run_dir, record)
-        pop = None if ckpt is None else _population(ckpt, member)
+            folder, member = _sweep_checkpoint(run_dir, record)
+        pop = None if folder is None else _population(folder, member)
         if pop is None and top_k is not None:
             raise MissingPathError(
                 f"{run_dir} has no checkpoint (--top-k reads its final population)"
@@ -178,7 +166,8 @@ def load_sources(run_dir, top_k: int | None = None) -> list[Source]:
     Without ``top_k``: the run's ``best.json`` (else the best of its newest
     checkpoint). With ``top_k``: the best K of the newest checkpoint's
     population. Each with the run's own fitness config, params, oscillator.
-    Raises ``MissingPathError`` / ``InputFileError`` / ``ConfigError``.
+    Raises ``MissingPathError`` / ``CheckpointError`` (config.json, checkpoint)
+    / ``InputFileError`` / ``ConfigError``.
     """
     if top_k is not None and (isinstance(top_k, bool) or top_k < 1):
         raise ConfigError(f"--top-k must be >= 1, got {top_k}")
@@ -195,6 +184,27 @@ def load_sources(run_dir, top_k: int | None = None) -> list[Source]:
             sources.append(_run_source(member, m_record, m_cfg, top_k))
         return sources
     return [_run_source(run_dir, record, cfg, top_k)]
+
+
+def collect_sources(
+    dirs: Sequence = (),
+    genes_files: Sequence = (),
+    paper: bool = False,
+    top_k: int | None = None,
+) -> list[Source]:
+    """Every genome ``cpgevo connections`` analyses, each read and checked
+    before anything is computed or written: the run folders' (``load_sources``),
+    the genes files', and the paper's (``paper``, or when nothing else is
+    given). ``top_k`` needs a run folder (it reads the final population)."""
+    if top_k is not None and (isinstance(top_k, bool) or top_k < 1):
+        raise ConfigError(f"--top-k must be >= 1, got {top_k}")
+    if top_k is not None and not dirs:
+        raise ConfigError("--top-k needs a RUN_DIR (it reads the final population)")
+    sources = [s for d in dirs for s in load_sources(d, top_k)]
+    sources += [genes_source(path) for path in genes_files]
+    if paper or not sources:
+        sources.append(paper_source())
+    return sources
 
 
 def _group_key(src: Source):

@@ -3,6 +3,8 @@
 A run is a frozen :class:`~cpgevo.config.RunConfig` and a run folder
 (``cpgevo.runfolder``: config.json, metrics.jsonl, status.json, the lock and
 the checkpoints; ``cpgevo.artifacts``: best.json and the figures at the end).
+``evolve``, ``run_sweep`` and ``resume`` check everything they can before
+anything is written in one place, :func:`preflight`.
 
 How it runs: the initial population (``genome.sample`` over the bounds) is
 evaluated in one batch and checkpointed as generation 0. Then jitted chunks of
@@ -73,7 +75,7 @@ from cpgevo import (
     sharding,
     ssga,
 )
-from cpgevo.errors import CheckpointError, ConfigError, MissingPathError
+from cpgevo.errors import CheckpointError, ConfigError
 from cpgevo.memory import check_memory
 from cpgevo.oscillator import OscillatorParams
 from cpgevo.runfolder import CHECKPOINTS, CONFIG_FILE, METRICS_FILE, Member
@@ -145,7 +147,7 @@ def snapshot_generations(n_generations: int) -> tuple[int, int, int]:
 
 def default_evaluator(cfg: config.RunConfig | None = None) -> Evaluator:
     """The run's evaluator: the planar walker's fitness, or with ``[physics]
-    kind = "mjx"`` the 3-D one (``fitness3d.evaluator``: its K starts drawn
+    kind = "3d"`` the 3-D one (``fitness3d.evaluator``: its K starts drawn
     from the run's seed; a sweep's from its base config's seed)."""
     if cfg is not None and cfg.physics is not None and cfg.physics.three_d:
         from cpgevo import fitness3d
@@ -237,18 +239,55 @@ def _chunk_mesh(cfg: config.RunConfig, batched: bool):
     return sharding.make_mesh(cfg.run.devices)
 
 
+def _speculative_width(cfg: config.RunConfig, batched: bool) -> int:
+    """Children proposed per batch by the speculative k = 1 loop, or 0 for the
+    generation-by-generation one: a sweep (vmapped), a batched k > 1 run and a
+    3-D run keep that; a batch never spans more than one chunk."""
+    ev = cfg.evolution
+    three_d = cfg.physics is not None and cfg.physics.three_d
+    if batched or three_d or ev.children != 1 or not ev.speculative:
+        return 0
+    return min(ev.speculative_batch, cfg.run.chunk)
+
+
 @functools.lru_cache(maxsize=16)
 def _chunk_fn(cfg: config.RunConfig, evaluator: Evaluator, batched: bool):
     """``chunk(state, fparams, stop) -> (state, metrics[chunk])``, jitted.
 
     Generations at or past ``stop`` are no-ops with ``valid`` false, so the same
-    compiled chunk serves a final partial chunk and a resumed run.
+    compiled chunk serves a final partial chunk and a resumed run. With
+    ``[evolution] speculative`` a k = 1 run (``_speculative_width``) makes and
+    walks the children of the coming generations as one batch and keeps them
+    while they are the sequential run's (``ssga.propose``): the same states
+    and metrics, bit for bit where the fitness gives a genome the same bits in
+    a batch as alone (docs/evolution.md, "Speculative k = 1").
     """
     ga_cfg = _ga_config(cfg)
     low, high = (jnp.asarray(b) for b in cfg.gene_bounds())
     snaps = jnp.asarray(snapshot_generations(cfg.evolution.generations), jnp.int32)
     log_every, worst = cfg.run.log_every, fitness.WORST_FITNESS
     mesh = _chunk_mesh(cfg, batched)
+    width, length = _speculative_width(cfg, batched), cfg.run.chunk
+
+    def record(rs: RunState, ga: ssga.SSGAState, m: dict):
+        """The generation just done: its snapshots and its metrics line."""
+        best = m.pop("best_index")
+        hit = ga.generation == snaps
+        rs = rs.replace(
+            ga=ga,
+            snap_genes=jnp.where(hit[:, None], ga.genes[best][None, :], rs.snap_genes),
+            snap_fitness=jnp.where(hit, ga.fitness[best], rs.snap_fitness),
+            snap_terms=jnp.where(hit[:, None], ga.terms[best][None, :], rs.snap_terms),
+        )
+        m["diversity"] = jax.lax.cond(
+            ga.generation % log_every == 0,
+            ssga.diversity,
+            lambda g: jnp.zeros((), jnp.float32),
+            ga.genes,
+        )
+        m["generation"] = ga.generation
+        m["valid"] = jnp.ones((), bool)
+        return rs, m
 
     def chunk(rs: RunState, fparams, stop):
         def evaluate_k(genes):
@@ -260,29 +299,13 @@ def _chunk_fn(cfg: config.RunConfig, evaluator: Evaluator, batched: bool):
 
         def step(rs):
             ga, m = ssga.generation(rs.ga, evaluate, ga_cfg, low, high)
-            best = m.pop("best_index")
-            hit = ga.generation == snaps
-            rs = rs.replace(
-                ga=ga,
-                snap_genes=jnp.where(
-                    hit[:, None], ga.genes[best][None, :], rs.snap_genes
-                ),
-                snap_fitness=jnp.where(hit, ga.fitness[best], rs.snap_fitness),
-                snap_terms=jnp.where(
-                    hit[:, None], ga.terms[best][None, :], rs.snap_terms
-                ),
-            )
-            m["diversity"] = jax.lax.cond(
-                ga.generation % log_every == 0,
-                ssga.diversity,
-                lambda g: jnp.zeros((), jnp.float32),
-                ga.genes,
-            )
-            m["generation"] = ga.generation
-            m["valid"] = jnp.ones((), bool)
-            return rs, m
+            return record(rs, ga, m)
 
         shapes = jax.eval_shape(step, rs)[1]
+        if width:
+            return _speculative_chunk(
+                rs, stop, evaluate, record, shapes, ga_cfg, low, high, width, length
+            )
 
         def skip(rs):
             return rs, jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
@@ -290,13 +313,66 @@ def _chunk_fn(cfg: config.RunConfig, evaluator: Evaluator, batched: bool):
         def body(rs, _):
             return jax.lax.cond(rs.ga.generation < stop, step, skip, rs)
 
-        return jax.lax.scan(body, rs, None, length=cfg.run.chunk)
+        return jax.lax.scan(body, rs, None, length=length)
 
     if batched:
         chunk = sharding.sharded_batch(
             jax.vmap(chunk, in_axes=(0, 0, None)), mesh, (0, 1)
         )
     return jax.jit(chunk, out_shardings=sharding.replicated(mesh))
+
+
+def _speculative_chunk(
+    rs, stop, evaluate, record, shapes, ga_cfg, low, high, width, length
+):
+    """``length`` generations of a k = 1 run (those at or past ``stop`` no-ops,
+    as in the scan) in batches: ``width`` children proposed from the state and
+    walked together, then accepted in generation order while each is still
+    the sequential run's child (``ssga.still_exact``); the first that is not
+    ends the batch and the next batch starts at its generation. Returns
+    ``(state, metrics[length])`` as the generation-by-generation scan does."""
+    n = rs.ga.fitness.shape[0]
+    lines = jax.tree.map(lambda s: jnp.zeros((length, *s.shape), s.dtype), shapes)
+
+    def batch(carry):
+        rs, lines, done = carry
+        proposal = ssga.propose(rs.ga, ga_cfg, low, high, width)
+        # The last batch of a chunk (or of the run) is cut short.
+        room = jnp.minimum(jnp.minimum(length - done, stop - rs.ga.generation), width)
+        fit, terms = evaluate(proposal.children)
+
+        def more(c):
+            _, _, i, _, exact = c
+            return exact & (i < room)
+
+        def take(c):
+            rs, lines, i, written, _ = c
+            ga, slot = ssga.accept(
+                rs.ga,
+                proposal,
+                i,
+                jax.lax.dynamic_slice_in_dim(fit, i, 1),
+                jax.lax.dynamic_slice_in_dim(terms, i, 1),
+            )
+            rs, m = record(rs, ga, ssga.summary(ga))
+            lines = jax.tree.map(lambda a, x: a.at[done + i].set(x), lines, m)
+            written = written.at[slot].set(True)
+            # Whether the next child is still the sequential run's.
+            exact = ssga.still_exact(
+                ga, proposal, jnp.minimum(i + 1, width - 1), written
+            )
+            return rs, lines, i + 1, written, exact
+
+        start = (rs, lines, jnp.int32(0), jnp.zeros((n,), bool), jnp.bool_(True))
+        rs, lines, taken, _, _ = jax.lax.while_loop(more, take, start)
+        return rs, lines, done + taken
+
+    def left(carry):
+        rs, _, done = carry
+        return (done < length) & (rs.ga.generation < stop)
+
+    rs, lines, _ = jax.lax.while_loop(left, batch, (rs, lines, jnp.int32(0)))
+    return rs, lines
 
 
 # --- state <-> checkpoint ------------------------------------------------------
@@ -391,6 +467,64 @@ class _Stopper:
 # --- the driver ----------------------------------------------------------------
 
 
+def preflight(
+    cfg: config.RunConfig,
+    n_runs: int = 1,
+    *,
+    sweep: config.SweepConfig | None = None,
+    new_dir: Path | None = None,
+    same: tuple[str, Any] | None = None,
+    init_from: str | os.PathLike | None = None,
+    log: Callable[[str], None] | None = None,
+    local: bool = False,
+) -> tuple[np.ndarray | None, dict[str, Any] | None]:
+    """What ``evolve``, ``run_sweep`` and ``resume`` check before anything is
+    written, in this order (each failure a one-line ``CpgevoError``):
+
+    1. the config's values (``config.validate``: a hand-built config too) and
+       a ``sweep``'s members' fitness params;
+    2. the devices (``run.devices``) and the processes (``physics.check_processes``:
+       MuJoCo C runs in one);
+    3. the host memory of ``n_runs`` runs (``memory.check_memory``, process 0);
+    4. that every process has the same ``same = (what, value)``;
+    5. the run folder ``init_from`` that seeds the population
+       (``runfolder.seed_population``; ``log`` says when it seeds from an older
+       checkpoint than the newest);
+    6. the new run folder ``new_dir`` (``runfolder.prepare_new``: not a run
+       already, writable; created empty, on process 0).
+
+    ``local``: the caller runs on process 0 alone (resume's reading of its
+    folder): the memory is checked here. Returns the seed population and the
+    record ``config.json`` keeps of it, or ``(None, None)``.
+    """
+    config.validate(cfg)
+    if sweep is not None:
+        n_runs = len(sweep.runs)
+        for r in sweep.runs:
+            config.validate_fitness_params(r.fitness_params, f"sweep.runs.{r.name}")
+    sharding.resolve_devices(cfg.run.devices)
+    physics.check_processes(cfg.physics, multihost.count())
+    if local:
+        check_memory(cfg, n_runs)
+    else:
+        multihost.on_primary(check_memory, cfg, n_runs)
+    if same is not None:
+        multihost.check_same(*same)
+    seed_genes, seed_record = None, None
+    if init_from is not None:
+        seed_genes, seed_record = runfolder.seed_population(
+            Path(init_from),
+            cfg.evolution.population,
+            cfg.gene_bounds(),
+            cfg.evolution.seed,
+            log=log if multihost.is_primary() else None,
+        )
+        multihost.check_same("seed populations", seed_record)
+    if new_dir is not None:
+        multihost.on_primary(runfolder.prepare_new, new_dir)
+    return seed_genes, seed_record
+
+
 def evolve(
     cfg: config.RunConfig,
     run_dir: str | os.PathLike,
@@ -420,20 +554,13 @@ def evolve(
         log: where one-line messages go.
     """
     run_dir = Path(run_dir)
-    config.validate(cfg)
-    sharding.resolve_devices(cfg.run.devices)  # a ConfigError before any file
-    physics.check_processes(cfg.physics, multihost.count())
-    multihost.on_primary(check_memory, cfg)
-    multihost.check_same("configs", config.to_dict(cfg))
-    seed_genes, seed_record = None, None
-    if init_from is not None:
-        seed_genes, seed_record = runfolder.seed_population(
-            Path(init_from),
-            cfg.evolution.population,
-            cfg.gene_bounds(),
-            cfg.evolution.seed,
-        )
-        multihost.check_same("seed populations", seed_record)
+    seed_genes, seed_record = preflight(
+        cfg,
+        new_dir=run_dir,
+        same=("configs", config.to_dict(cfg)),
+        init_from=init_from,
+        log=log,
+    )
 
     def setup():
         runfolder.prepare_new(run_dir)  # again: another process may have started it
@@ -441,7 +568,6 @@ def evolve(
         record = runfolder.config_record("run", cfg, extra)
         runfolder.write_json(run_dir / CONFIG_FILE, record)
 
-    multihost.on_primary(runfolder.prepare_new, run_dir)
     with runfolder.primary_lock(run_dir, setup):
         members = [Member(None, run_dir, cfg)]
         return _drive(
@@ -472,23 +598,21 @@ def run_sweep(
     """Start a sweep: S runs that differ in fitness params, as one vmapped batch;
     the arguments are those of ``evolve``."""
     out_dir = Path(out_dir)
-    config.validate(sweep.base)  # as evolve does: a hand-built config too
-    for r in sweep.runs:
-        config.validate_fitness_params(r.fitness_params, f"sweep.runs.{r.name}")
-    sharding.resolve_devices(sweep.base.run.devices)
-    physics.check_processes(sweep.base.physics, multihost.count())
-    multihost.on_primary(check_memory, sweep.base, len(sweep.runs))
     record = runfolder.config_record(
         "sweep", sweep.base, {"runs": [runfolder.sweep_run_dict(r) for r in sweep.runs]}
     )
-    multihost.check_same("sweep configs", [record["config"], record["runs"]])
+    preflight(
+        sweep.base,
+        sweep=sweep,
+        new_dir=out_dir,
+        same=("sweep configs", [record["config"], record["runs"]]),
+    )
 
     def setup():
         runfolder.prepare_new(out_dir)  # again: another process may have started it
         runfolder.write_json(out_dir / CONFIG_FILE, record)
         runfolder.sweep_members(out_dir, sweep)
 
-    multihost.on_primary(runfolder.prepare_new, out_dir)
     with runfolder.primary_lock(out_dir, setup):
         members = runfolder.sweep_members(out_dir, sweep, write=False)
         return _drive(
@@ -542,21 +666,7 @@ def resume(
     )
 
     def read() -> tuple[dict, config.RunConfig, config.RunConfig, list[str]]:
-        if not run_dir.is_dir():
-            raise MissingPathError(f"run folder not found: {run_dir}")
-        if not (run_dir / CONFIG_FILE).is_file():
-            raise MissingPathError(f"{run_dir} is not a run folder (no {CONFIG_FILE})")
-        record = runfolder.read_record(run_dir)
-        try:
-            stored = config.from_dict(record["config"])
-        except (KeyError, TypeError) as err:
-            raise CheckpointError(
-                f"{run_dir / CONFIG_FILE} is malformed: {err}"
-            ) from None
-        except ConfigError as err:
-            raise CheckpointError(
-                f"{run_dir / CONFIG_FILE} does not match this cpgevo's config: {err}"
-            ) from None
+        record, stored = runfolder.read_config(run_dir)
         new = cfg if cfg is not None else stored
         allow = list(allow_change)
         if generations is not None:
@@ -564,10 +674,9 @@ def resume(
             allow.append("evolution.generations")
         if devices is not None:
             new = config.with_overrides(new, **{"run.devices": devices})
-        sharding.resolve_devices(new.run.devices)
-        physics.check_processes(new.physics, multihost.count())
         # Another machine may have less memory than the one that started it.
-        check_memory(new, len(record["runs"]) if record["kind"] == "sweep" else 1)
+        n_runs = len(record["runs"]) if record["kind"] == "sweep" else 1
+        preflight(new, n_runs, local=True)
         return record, stored, new, allow
 
     got = multihost.on_primary(read)
@@ -639,6 +748,7 @@ def resume(
                     new.evolution.population,
                     new.gene_bounds(),
                     new.evolution.seed,
+                    log=log if multihost.is_primary() else None,
                 )
         return _drive(
             run_dir,

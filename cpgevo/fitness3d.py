@@ -21,14 +21,15 @@ evaluation (the paper's oscillator is open-loop: its targets do not depend on
 the body). With sensory feedback (``physics.feedback``, beyond the paper;
 its evolved gains are genes 53.., ``genes[N, 53 + E]``) the walks are closed
 loop: oscillator and physics alternate every control cycle
-(``walk3d.closed_loop``). ``"jax"`` is MJX (float32) in the same program,
-vmapped. ``"auto"
-picks C on a CPU backend (5-11x faster there, docs/benchmarks.md) and MJX
-on an accelerator. Both use ``humanoid.HumanoidConfig``'s model and options,
+(``walk3d.closed_loop``). ``"mjx"`` is MJX (float32) in the same program,
+vmapped. ``"auto"`` picks C on a CPU backend (5-11x faster there,
+docs/benchmarks.md) and MJX on an accelerator. Both step the one model
+(``humanoid.HumanoidEnv.make_mj_model``) with its options,
 so a gait scored here is what ``humanoid.HumanoidEnv`` and
-``screen.c_walk`` run.
+``walk3d.c_first_fall`` run.
 
-A walk ends at its first fall (the env's tilt and height tests): nothing after
+A walk ends at its first fall (``humanoid.fallen``: tilt, height, non-finite;
+the starts are ``humanoid.starts``'): nothing after
 it is scored. Per walk::
 
     f = Eq. (13)'s terms and the ZMP term, measured in 3-D, over the scored
@@ -48,7 +49,7 @@ The K starts are drawn once per run from its seed (common random numbers): a
 genome keeps its fitness, so the steady-state GA's elitism is not fooled by a
 lucky draw that would otherwise stay in the population forever, and a resumed
 run is the same run. Robustness to starts not seen in evolution is checked
-separately (``refine3d.robustness``, docs/results.md).
+separately (``check_walk``; in MJX ``walk3d.robustness``, docs/results.md).
 
 3-D measurements (docs/decisions.md, "Beyond the paper"): support is the lower
 sole, switching when it rises ``SUPPORT_SWITCH_HEIGHT`` above the other; a
@@ -66,7 +67,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cpgevo import feedback, fitness, genome, humanoid, screen, walk3d, walker2d
+from cpgevo import feedback, fitness, genome, humanoid, walk3d, walker2d
 from cpgevo.controller import Controller
 from cpgevo.errors import ConfigError
 from cpgevo.oscillator import CONTROL_PERIOD_S
@@ -74,7 +75,6 @@ from cpgevo.physics import TERM_NAMES, PhysicsConfig, resolve_impl
 
 DT = CONTROL_PERIOD_S
 SUPPORT_SWITCH_HEIGHT = 0.003  # m: support passes when its sole rises this much
-_START_STREAM = 0x3D57A27  # folded into the run's seed for the K starts
 
 
 def env_config(fitness_config: fitness.FitnessConfig) -> humanoid.HumanoidConfig:
@@ -92,24 +92,16 @@ def env_config(fitness_config: fitness.FitnessConfig) -> humanoid.HumanoidConfig
 
 
 def starts(physics: PhysicsConfig, seed: int, robot) -> tuple[np.ndarray, np.ndarray]:
-    """The K start states of a run: ``qpos[K, nq]`` and ``qvel[K, nv]``.
+    """The K start states of a run: ``qpos[K, nq]`` and ``qvel[K, nv]``
+    (``humanoid.starts``, the ``"run"`` stream).
 
     Start 0 is the ``stand`` keyframe at rest; starts 1..K-1 add
     ``joint_noise`` rad of Gaussian noise to every leg and arm joint and
     ``push`` m/s to the trunk's horizontal velocity, drawn from the run's
     ``seed`` (the same K starts for every evaluation of the run).
     """
-    joints = np.concatenate([robot.leg_qpos_adr, robot.arm_qpos_adr])
-    rng = np.random.default_rng([_START_STREAM, seed])
-    k = physics.starts
-    noise = rng.standard_normal((k, len(joints)))
-    push = rng.standard_normal((k, 2))
-    noise[0], push[0] = 0.0, 0.0
-    qpos = np.tile(robot.stand_qpos, (k, 1))
-    qpos[:, joints] += physics.joint_noise * noise
-    qvel = np.zeros((k, robot.mj_model.nv))
-    qvel[:, :2] = physics.push * push
-    return qpos, qvel
+    return humanoid.starts(robot, physics.starts, physics.joint_noise,
+                           physics.push, seed, stream="run")  # fmt: skip
 
 
 # -- scoring --------------------------------------------------------------------------
@@ -122,9 +114,8 @@ def score_walk(obs, params: fitness.FitnessParams, fconfig, physics: PhysicsConf
     n = obs.shape[0]
     half = jnp.asarray(robot.foot_half_size, jnp.float32)
     sole_drop = jnp.array([0.0, 0.0, half[2]], jnp.float32)
-    cos_tilt = np.float32(np.cos(env_cfg.fall_tilt))
     finite = jnp.all(jnp.isfinite(obs), axis=-1)
-    fell = (obs[:, 4] < cos_tilt) | (obs[:, 2] < env_cfg.fall_height) | ~finite
+    fell = humanoid.fallen(obs[:, 4], obs[:, 2], finite, env_cfg)
     first = jnp.where(jnp.any(fell), jnp.argmax(fell), n)  # index of the fall
     t_fall = jnp.minimum(first + 1, n).astype(jnp.float32) * DT
     t_fall = jnp.where(first < n, t_fall, n * DT)
@@ -170,7 +161,7 @@ def score_walk(obs, params: fitness.FitnessParams, fconfig, physics: PhysicsConf
         return (support, new_anchor, com_f, acc), scored
 
     carry0 = (support0, anchor0, walker2d.com_filter_init(obs[0, 5:8]),
-              fitness._acc_init())  # fmt: skip
+              fitness.init_sums())  # fmt: skip
     (_, _, _, acc), scored = jax.lax.scan(body, carry0, (obs, jnp.arange(n)))
     n_scored = jnp.sum(scored).astype(jnp.float32)
     terms6 = fitness.terms_from(acc, params, jnp.maximum(n_scored, 1.0))
@@ -287,7 +278,7 @@ def check_walk(
     fb: feedback.FeedbackConfig | None = None,
 ) -> dict:
     """Does ``genes`` walk in MuJoCo C (float64), arms at 0, with the servo
-    targets the evaluator computes (``screen.c_walk``)? From the standing
+    targets the evaluator computes (``walk3d.c_first_fall``)? From the standing
     start for ``standing_s``, and from ``n_perturbed`` starts with ``noise``
     rad on every joint (a NumPy stream per start from ``seed``, not the
     run's own starts) for ``perturbed_s``. Speeds are forward progress over
@@ -297,17 +288,15 @@ def check_walk(
     fconfig = fitness.default_config() if fconfig is None else fconfig
     cfg = env_config(fconfig)
     genes = np.asarray(genes, np.float32).reshape(1, -1)
-    closed = fb is not None and fb.on
-    walk = (
-        functools.partial(_closed_first_fall, fb=fb) if closed else screen.c_first_fall
-    )
-    stand = walk(genes, standing_s, cfg)
-    pert = walk(np.repeat(genes, n_perturbed, 0), perturbed_s, cfg, noise, seed)
+    fb = fb if fb is not None and fb.on else None  # None: the open loop
+    stand = walk3d.c_first_fall(genes, standing_s, cfg, fb=fb)
+    pert = walk3d.c_first_fall(np.repeat(genes, n_perturbed, 0), perturbed_s, cfg,
+                               noise, seed, fb=fb)  # fmt: skip
     up = ~pert["fell"]
     speed = pert["forward_m"] / pert["first_fall_s"]
     return {
         "physics": "MuJoCo C (float64), arms at 0"
-        + (f", feedback {fb.describe()}" if closed else ""),
+        + (f", feedback {fb.describe()}" if fb is not None else ""),
         "standing": {
             "seconds": standing_s,
             "first_fall_s": float(stand["first_fall_s"][0]),
@@ -325,44 +314,4 @@ def check_walk(
             "speed_up_min": float(speed[up].min()) if up.any() else None,
             "speed_up_median": float(np.median(speed[up])) if up.any() else None,
         },
-    }
-
-
-def _closed_first_fall(genes, seconds, cfg, noise=0.0, seed=0, *, fb):
-    """``screen.c_first_fall`` with feedback ``fb``: the same starts (the
-    ``stand`` keyframe plus ``noise`` rad on every joint, a NumPy stream per
-    robot from ``seed``; rounded to float32 as they enter JAX), closed-loop
-    walks in MuJoCo C, scored up to the first fall."""
-    env = walk3d.env(cfg)
-    r = env.robot
-    genes = np.atleast_2d(np.asarray(genes, np.float32))
-    n, t = len(genes), round(seconds / DT)
-    qpos = screen.perturbed_stands(r, n, noise, seed)
-    G = np.broadcast_to(
-        feedback.matrix(fb, r, cfg.reading), (n, 12, len(feedback.SIGNALS))
-    )
-    W, mu = genome.decode(jnp.asarray(genes))
-    osc = env.osc_params
-    run = jax.jit(
-        lambda W, mu, G, q, v: walk3d.closed_loop("c", cfg, W, mu, G, q, v, t, osc)
-    )
-    obs = np.asarray(
-        run(
-            W,
-            mu,
-            jnp.asarray(G),
-            jnp.asarray(qpos, jnp.float32),
-            jnp.zeros((n, r.mj_model.nv), jnp.float32),
-        )  # fmt: skip
-    )
-    fell = (obs[..., 4] < np.cos(cfg.fall_tilt)) | (obs[..., 2] < cfg.fall_height)
-    fell |= ~np.all(np.isfinite(obs), axis=-1)
-    any_fall = fell.any(axis=1)
-    first = np.where(any_fall, fell.argmax(axis=1), t - 1)
-    rows = np.arange(n)
-    return {
-        "first_fall_s": np.where(any_fall, (first + 1) * DT, t * DT),
-        "fell": any_fall,
-        "forward_m": obs[rows, first, 0] - qpos[:, 0],
-        "lateral_m": np.abs(obs[rows, first, 1] - qpos[:, 1]),
     }

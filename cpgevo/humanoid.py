@@ -17,6 +17,17 @@ thresholds of :class:`HumanoidConfig`) is counted and the robot is put back
 standing, branch-free (``jnp.where`` over the pytree); a learner held outside
 the state is untouched by it.
 
+Below the walk backend (``cpgevo.walk3d``, which imports this module), so
+shared by every 3-D caller: the one physics model (:meth:`HumanoidEnv.make_mj_model`,
+MuJoCo C's and MJX's), the one fall test (:func:`fallen`: tilt, height,
+non-finite), the one upright formula (:func:`upright`) and the one start
+generator (:func:`starts`: standing, perturbed, pushed; its random stream a
+parameter). :meth:`HumanoidEnv.physics` is the one MJX control cycle; the
+balance learner's rollout (:func:`rollout`) stays here because its policy
+acts on the env state every cycle and a fall resets the robot inside the
+trace (the backend's walks hold the arms at 0 and end at the first fall;
+``walk3d.mjx_walks`` reuses :func:`rollout` for the screening's counts).
+
 Physics settings (docs/humanoid.md has the measurements): only the feet touch
 the floor (8 contact slots), 5 ms steps, the CG solver with a sparse mass
 matrix. That combination is the one MJX configuration whose compiled code
@@ -32,7 +43,6 @@ frame quaternion as intrinsic z-y-x angles (yaw does not enter).
 
 from __future__ import annotations
 
-import copy
 import dataclasses
 from collections.abc import Callable
 from functools import partial
@@ -193,10 +203,72 @@ def quat_to_tilt(quat: jax.Array) -> jax.Array:
     return jnp.stack([pitch, roll], axis=-1)
 
 
-def _upright_cos(quat: jax.Array) -> jax.Array:
-    """Cosine of the angle between the body z axis and the world z axis."""
+def upright(quat):
+    """Uprightness of a trunk with unit quaternion ``quat[..., 4]`` (w, x, y,
+    z): the cosine of the angle between its z axis and the world's. The one
+    formula of cpgevo; NumPy or JAX arrays."""
     x, y = quat[..., 1], quat[..., 2]
     return 1.0 - 2.0 * (x * x + y * y)
+
+
+def fallen(upright, height, finite, config: HumanoidConfig):
+    """The one fall test (every 3-D caller uses it): the trunk leans more than
+    ``config.fall_tilt`` from vertical (``upright`` is :func:`upright`), the
+    root is below ``config.fall_height`` (``height``, m), or the simulation
+    blew up (``finite`` false). NumPy (float64: MuJoCo C's own numbers) or
+    JAX arrays."""
+    too_tilted = upright < np.cos(config.fall_tilt)
+    return too_tilted | (height < config.fall_height) | ~finite
+
+
+START_STREAM = 0x3D57A27  # folded into a run's seed for its K starts
+
+
+def start_joints(robot: Robot) -> np.ndarray:
+    """qpos addresses that a perturbed start moves: every leg and arm joint."""
+    return np.concatenate([robot.leg_qpos_adr, robot.arm_qpos_adr])
+
+
+def starts(robot: Robot, n: int, joint_noise: float = 0.0, push: float = 0.0,
+           seed: int = 0, stream: str = "per_start"):  # fmt: skip
+    """The one generator of start states at rest: ``qpos[n, nq]``,
+    ``qvel[n, nv]`` (float64), the ``stand`` keyframe plus ``joint_noise``
+    rad of Gaussian noise on every leg and arm joint and ``push`` m/s of
+    Gaussian horizontal trunk velocity.
+
+    ``stream`` picks the random numbers:
+
+    * ``"run"`` (the 3-D evaluator's K starts): one NumPy stream
+      ``[START_STREAM, seed]`` draws the joint noise ``[n, joints]`` then the
+      pushes ``[n, 2]``; start 0 is the plain ``stand`` keyframe.
+    * ``"per_start"`` (the end-of-run check, the screening): start ``i`` from
+      its own stream ``[seed, i]`` (joint noise, then its push), so a start
+      does not depend on how many are drawn.
+
+    The MJX env's reset noise (``HumanoidConfig.init_noise``) moves the same
+    joints (:func:`start_joints`) with a JAX key, inside the trace.
+    """
+    joints = start_joints(robot)
+    nv = robot.mj_model.nv
+    qpos = np.tile(np.asarray(robot.stand_qpos, np.float64), (n, 1))
+    qvel = np.zeros((n, nv))
+    if stream == "run":
+        rng = np.random.default_rng([START_STREAM, seed])
+        noise = rng.standard_normal((n, len(joints)))
+        pushes = rng.standard_normal((n, 2))
+        noise[0], pushes[0] = 0.0, 0.0
+        qpos[:, joints] += joint_noise * noise
+        qvel[:, :2] = push * pushes
+    elif stream == "per_start":
+        for i in range(n) if joint_noise > 0 or push > 0 else ():
+            rng = np.random.default_rng([seed, i])
+            if joint_noise > 0:
+                qpos[i, joints] += joint_noise * rng.standard_normal(len(joints))
+            if push > 0:
+                qvel[i, :2] = push * rng.standard_normal(2)
+    else:
+        raise ConfigError(f"stream must be 'run' or 'per_start', got {stream!r}")
+    return qpos, qvel
 
 
 def _uncommitted(tree):
@@ -252,23 +324,37 @@ class HumanoidEnv:
         self._arm_act = jnp.asarray(r.arm_actuator)
         self._arm_lo = jnp.asarray(r.arm_range[:, 0], jnp.float32)
         self._arm_hi = jnp.asarray(r.arm_range[:, 1], jnp.float32)
-        self._joint_qpos = jnp.asarray(np.concatenate([r.leg_qpos_adr, r.arm_qpos_adr]))
+        self._joint_qpos = jnp.asarray(start_joints(r))
         # The standing data, computed once (positions, sensors) and reused by
-        # every reset.
+        # every reset (public: the backend starts its MJX walks from it).
         data = mujoco.MjData(self.mj_model)
         data.qpos[:] = r.stand_qpos
         data.ctrl[r.leg_actuator] = r.stand_qpos[r.leg_qpos_adr]
         data.ctrl[r.arm_actuator] = r.stand_qpos[r.arm_qpos_adr]
         mujoco.mj_forward(self.mj_model, data)
-        self._stand_data = _uncommitted(mjx.put_data(self.mj_model, data, impl="jax"))
+        self.stand_data = _uncommitted(mjx.put_data(self.mj_model, data, impl="jax"))
 
     @staticmethod
     def make_mj_model(config: HumanoidConfig, robot: Robot) -> mujoco.MjModel:
-        """A copy of the robot's MjModel with ``config``'s physics options.
-
-        MuJoCo C runs the same physics with this model (tests, benchmarks).
-        """
-        m = copy.deepcopy(robot.mj_model)
+        """The one physics model of the humanoid, for MuJoCo C and MJX alike:
+        the robot's MJCF with ``config``'s physics options and three sensors
+        added for the 3-D fitness (``cpgevo.walk3d``): the two foot boxes'
+        positions and the trunk subtree's CoM, after the robot's own sensors
+        (whose addresses stay). Sensors do not change the physics."""
+        spec = mujoco.MjSpec.from_file(str(robot.path))
+        m0 = robot.mj_model
+        for gid in robot.foot_geoms:
+            s = spec.add_sensor()
+            s.type = mujoco.mjtSensor.mjSENS_FRAMEPOS
+            s.objtype = mujoco.mjtObj.mjOBJ_GEOM
+            s.objname = mujoco.mj_id2name(m0, mujoco.mjtObj.mjOBJ_GEOM, int(gid))
+        s = spec.add_sensor()
+        s.type = mujoco.mjtSensor.mjSENS_SUBTREECOM
+        s.objtype = mujoco.mjtObj.mjOBJ_BODY
+        s.objname = mujoco.mj_id2name(
+            m0, mujoco.mjtObj.mjOBJ_BODY, int(robot.root_body)
+        )
+        m = spec.compile()
         m.opt.timestep = config.timestep
         m.opt.solver = {"cg": mujoco.mjtSolver.mjSOL_CG}[config.solver]
         m.opt.iterations = config.iterations
@@ -280,7 +366,7 @@ class HumanoidEnv:
     # -- reset ------------------------------------------------------------
 
     def _standing(self, key: jax.Array) -> mjx.Data:
-        data = self._stand_data
+        data = self.stand_data
         if self.config.init_noise > 0:
             noise = self.config.init_noise * jax.random.normal(
                 key, (self._joint_qpos.shape[0],), jnp.float32
@@ -336,13 +422,12 @@ class HumanoidEnv:
         z = data.geom_xpos[jnp.asarray(r.foot_geoms), 2]
         return z - jnp.float32(r.foot_half_size[2])
 
-    def _fallen(self, data: mjx.Data) -> jax.Array:
+    def fallen(self, data: mjx.Data) -> jax.Array:
+        """:func:`fallen` of MJX data ``data``."""
         r = self.robot
         quat = data.sensordata[r.quat_adr : r.quat_adr + 4]
-        too_tilted = _upright_cos(quat) < np.cos(self.config.fall_tilt)
-        too_low = data.qpos[2] < self.config.fall_height
-        broken = ~jnp.all(jnp.isfinite(data.qpos))  # a blown-up simulation
-        return too_tilted | too_low | broken
+        finite = jnp.all(jnp.isfinite(data.qpos))  # a blown-up simulation
+        return fallen(upright(quat), data.qpos[2], finite, self.config)
 
     def _metrics(self, data: mjx.Data, fell: jax.Array) -> dict:
         tilt, gyro = self.sensors(data)
@@ -422,7 +507,7 @@ class HumanoidEnv:
             )
         osc, ctrl = self.targets(state, arm_action)
         data = self.physics(state.data, ctrl)
-        fell = self._fallen(data)
+        fell = self.fallen(data)
         dt = jnp.float32(oscillator.CONTROL_PERIOD_S)
         stepped = state.replace(
             data=data,
@@ -449,37 +534,6 @@ class HumanoidEnv:
 # -- rollouts --------------------------------------------------------------
 
 PolicyFn = Callable[[object, HumanoidState], tuple[object, jax.Array]]
-
-
-def physics_rollout(env: HumanoidEnv):
-    """Jitted ``(data, ctrls[T, nu]) -> qpos[T, nq]``: MJX physics alone (no
-    oscillator, no fall test), ``qpos`` after each 0.01 s control cycle; the
-    MJX twin of :func:`c_rollout`."""
-
-    def run(data, ctrls):
-        def body(d, u):
-            d = env.physics(d, u)
-            return d, d.qpos
-
-        return jax.lax.scan(body, data, ctrls)[1]
-
-    return jax.jit(run)
-
-
-def c_rollout(env: HumanoidEnv, ctrls) -> np.ndarray:
-    """The reference: the same servo targets in MuJoCo C (float64), same model
-    and options, from the ``stand`` keyframe; ``qpos[T, nq]`` after each
-    0.01 s control cycle."""
-    m = env.make_mj_model(env.config, env.robot)
-    d = mujoco.MjData(m)
-    d.qpos[:] = env.robot.stand_qpos
-    out = []
-    for u in np.asarray(ctrls):
-        d.ctrl[:] = u
-        for _ in range(env.config.n_substeps):
-            mujoco.mj_step(m, d)
-        out.append(d.qpos.copy())
-    return np.array(out)
 
 
 def zero_policy(carry, state: HumanoidState):
@@ -513,7 +567,11 @@ def rollout(
       rollout), ``tilt_mean`` / ``tilt_abs_mean`` / ``tilt_rms`` /
       ``tilt_max`` [2] (pitch, roll; max of the absolute value),
       ``gyro_rms`` [3], ``distance`` (root x travelled, summed over resets),
-      ``torso_pos`` [3] (final). ``traces`` (None unless ``trace``): per step
+      ``torso_pos`` [3] (final), ``first_fall_s`` (``state.time`` at the
+      first fall, ``n_steps`` cycles if none), ``mean_time_to_fall_s`` (time
+      of the last fall / falls; ``n_steps`` cycles if none), ``pos_up`` [3]
+      (root position at the first fall, or at the end). ``traces`` (None
+      unless ``trace``): per step
       ``tilt`` [n, 2], ``gyro`` [n, 3], ``torso_pos`` [n, 3], ``fell`` [n],
       ``qpos`` [n, nq], ``ctrl`` [n, nu], ``time`` [n].
 
@@ -522,6 +580,7 @@ def rollout(
     if not isinstance(n_steps, int | np.integer) or n_steps < 1:
         raise ConfigError(f"n_steps must be a positive integer, got {n_steps!r}")
     policy_fn = zero_policy if policy_fn is None else policy_fn
+    t_end = jnp.float32(n_steps * oscillator.CONTROL_PERIOD_S)
     zeros2 = jnp.zeros(2, jnp.float32)
     acc0 = {
         "falls": jnp.zeros((), jnp.int32),
@@ -531,6 +590,9 @@ def rollout(
         "tilt_max": zeros2,
         "gyro_sq_sum": jnp.zeros(3, jnp.float32),
         "distance": jnp.zeros((), jnp.float32),
+        "first_fall_s": t_end,
+        "last_fall_s": jnp.zeros((), jnp.float32),
+        "pos_up": state.data.qpos[:3],
     }
 
     def body(loop, _):
@@ -540,7 +602,14 @@ def rollout(
         new = env.step(state, action)
         m = new.metrics
         tilt = m["tilt"]
+        fell = m["fell"]
+        up = acc["falls"] == 0
         acc = {
+            "first_fall_s": jnp.where(fell & up, new.time, acc["first_fall_s"]),
+            "last_fall_s": jnp.where(fell, new.time, acc["last_fall_s"]),
+            # Where the robot was before its first fall (the falling cycle
+            # itself included: its metrics precede the reset).
+            "pos_up": jnp.where(up, m["torso_pos"], acc["pos_up"]),
             "falls": acc["falls"] + m["fell"].astype(jnp.int32),
             "tilt_sum": acc["tilt_sum"] + tilt,
             "tilt_abs_sum": acc["tilt_abs_sum"] + jnp.abs(tilt),
@@ -576,6 +645,11 @@ def rollout(
         "gyro_rms": jnp.sqrt(acc["gyro_sq_sum"] / n),
         "distance": acc["distance"],
         "torso_pos": state.data.qpos[:3],
+        "first_fall_s": acc["first_fall_s"],
+        "mean_time_to_fall_s": jnp.where(
+            acc["falls"] > 0, acc["last_fall_s"] / jnp.maximum(acc["falls"], 1), t_end
+        ),
+        "pos_up": acc["pos_up"],
     }
     return state, carry, summary, traces
 

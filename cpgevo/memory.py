@@ -3,7 +3,9 @@
 ``check_memory`` compares an estimate of a run's (or a sweep's) peak host
 memory, arithmetic on the array sizes, with what the machine has left
 (``available_memory``), and refuses in one line a population that does not
-fit, naming the largest that does.
+fit, naming the largest that does; or, where the 3-D walks of one chunk
+alone do not fit (``[physics] starts`` x ``seconds`` x ``children``), names
+those settings instead.
 """
 
 from __future__ import annotations
@@ -77,6 +79,16 @@ def _memory_need(cfg: config.RunConfig, n_runs: int, n: int) -> int:
     return n_runs * max(initial, chunk) + RESERVE_BYTES
 
 
+def _walks_need(cfg: config.RunConfig, n_runs: int) -> int | None:
+    """Bytes of the 3-D walks a chunk runs at once (``children`` genomes x K
+    starts x T steps), which no population size changes; None when planar."""
+    if cfg.physics is None or not cfg.physics.three_d:
+        return None
+    ph = cfg.physics
+    per = ph.starts * ph.n_steps * WALK3D_BYTES_PER_STEP
+    return n_runs * cfg.evolution.children * per
+
+
 def _gib(n_bytes: float) -> str:
     return f"{n_bytes / 2**30:,.1f} GiB"
 
@@ -95,9 +107,20 @@ def check_memory(cfg: config.RunConfig, n_runs: int = 1) -> None:
     need = _memory_need(cfg, n_runs, n)
     if need <= avail:
         return
+    runs = f" x {n_runs} runs" if n_runs > 1 else ""
+    walks = _walks_need(cfg, n_runs)
+    if walks is not None and walks + RESERVE_BYTES > avail:
+        # The walks alone do not fit, whatever the population: name their size.
+        ph, k = cfg.physics, cfg.evolution.children
+        raise ConfigError(
+            f"physics.starts = {ph.starts:,} x physics.seconds = {ph.seconds:g} "
+            f"({ph.n_steps:,} steps) for {k:,} genomes at a time (evolution."
+            f"children){runs} needs about {_gib(walks)} of memory for the 3-D "
+            f"walks but this machine has {_gib(avail)} available; fewer starts, "
+            "shorter walks or fewer children fit"
+        )
     per_genome = _memory_need(cfg, n_runs, 1_000_000) - _memory_need(cfg, n_runs, 0)
     largest = int((avail - _memory_need(cfg, n_runs, 0)) / per_genome * 1e6)
-    runs = f" x {n_runs} runs" if n_runs > 1 else ""
     fits = (
         f"the largest population that fits{runs} is about {largest:,}"
         if largest >= 2

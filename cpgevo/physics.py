@@ -1,5 +1,12 @@
-"""A run's ``[physics]`` section: the planar walker (the paper) or the 3-D
-humanoid (``cpgevo.fitness3d``, beyond the paper).
+"""A run's ``[physics]`` section: which robot a run evolves on, the planar
+walker (the paper) or the 3-D humanoid (``cpgevo.fitness3d``, beyond the
+paper), and which engine walks the 3-D one.
+
+``kind`` names the robot (``"planar"`` or ``"3d"``), ``impl`` the engine of a
+3-D run (``"c"``, MuJoCo C; ``"mjx"``, MJX; ``"auto"``). The old spellings
+(``kind = "mjx"``, ``impl = "jax"``, of config.json files written before the
+names said the choice) are read as the new ones (:data:`KIND_ALIASES`,
+:data:`IMPL_ALIASES`).
 
 Kept apart from ``fitness3d`` so that reading a config does not load MuJoCo
 or MJX. The 3-D fitness has the planar fitness's six terms, measured on the
@@ -19,8 +26,11 @@ from cpgevo.errors import ConfigError
 from cpgevo.oscillator import CONTROL_PERIOD_S
 
 DT = CONTROL_PERIOD_S
-KINDS = ("planar", "mjx")
-IMPLS = ("auto", "c", "jax")
+KINDS = ("planar", "3d")
+IMPLS = ("auto", "c", "mjx")
+# Old names, still read: a config.json of an older run resumes with them.
+KIND_ALIASES = {"mjx": "3d"}
+IMPL_ALIASES = {"jax": "mjx"}
 AGGREGATES = ("mean", "worst")
 EXTRA_TERMS = ("survival_s", "forward_speed", "upright_fraction")
 TERM_NAMES = fitness.TERM_NAMES + EXTRA_TERMS
@@ -32,10 +42,12 @@ class PhysicsConfig:
     """A run's ``[physics]`` section (frozen, hashable, JSON-able).
 
     Attributes:
-        kind: ``"planar"`` (the paper: the kinematic walker of ``fitness``)
-            or ``"mjx"`` (the 3-D humanoid, this module).
-        impl: 3-D physics: ``"c"`` (MuJoCo C, float64, via a host call),
-            ``"jax"`` (MJX, float32) or ``"auto"`` (C on CPU, MJX otherwise).
+        kind: the robot: ``"planar"`` (the paper: the kinematic walker of
+            ``fitness``) or ``"3d"`` (the 3-D humanoid, this module); the old
+            ``"mjx"`` is read as ``"3d"``.
+        impl: the engine of a 3-D run: ``"c"`` (MuJoCo C, float64, via a host
+            call), ``"mjx"`` (MJX, float32) or ``"auto"`` (C on CPU, MJX
+            otherwise); the old ``"jax"`` is read as ``"mjx"``.
         seconds: horizon S of a 3-D walk (a positive multiple of 0.01 s,
             longer than ``fitness.warmup_steps``).
         starts: K, starts per genome (start 0 is the standing start, the
@@ -70,6 +82,10 @@ class PhysicsConfig:
     feedback_gain_max: float = 2.0
 
     def __post_init__(self):
+        for name, aliases in (("kind", KIND_ALIASES), ("impl", IMPL_ALIASES)):
+            value = getattr(self, name)
+            if isinstance(value, str) and value in aliases:
+                object.__setattr__(self, name, aliases[value])
         for name, valid in (("kind", KINDS), ("impl", IMPLS),
                             ("aggregate", AGGREGATES)):  # fmt: skip
             value = getattr(self, name)
@@ -100,7 +116,7 @@ class PhysicsConfig:
         fb = self.feedback_config  # validates the spec
         if fb.terms and not self.three_d:
             raise ConfigError(
-                'physics.feedback needs kind = "mjx": the planar walker has no '
+                'physics.feedback needs kind = "3d": the planar walker has no '
                 "dynamics (its trunk never tilts), so its feedback signals are zero"
             )
         g = self.feedback_gain_max
@@ -115,7 +131,7 @@ class PhysicsConfig:
 
     @property
     def three_d(self) -> bool:
-        return self.kind == "mjx"
+        return self.kind == "3d"
 
     @property
     def feedback_config(self):
@@ -136,17 +152,18 @@ def term_names(physics: PhysicsConfig | None) -> tuple[str, ...]:
 
 
 def resolve_impl(impl: str) -> str:
-    """``"auto"`` -> ``"c"`` on a CPU backend, ``"jax"`` otherwise."""
+    """The engine that runs: ``"auto"`` -> ``"c"`` on a CPU backend, ``"mjx"``
+    otherwise (an old ``"jax"`` is ``"mjx"``)."""
     if impl == "auto":
         import jax
 
-        return "c" if jax.default_backend() == "cpu" else "jax"
-    return impl
+        return "c" if jax.default_backend() == "cpu" else "mjx"
+    return IMPL_ALIASES.get(impl, impl)
 
 
 def check_processes(physics: PhysicsConfig | None, n_processes: int) -> None:
     """MuJoCo C runs in one host call of one process: with several processes
-    (``jax.distributed``) a 3-D run needs ``impl = "jax"`` (untested beyond
+    (``jax.distributed``) a 3-D run needs ``impl = "mjx"`` (untested beyond
     one process otherwise). Raises ``ConfigError`` before anything is written."""
     if physics is None or not physics.three_d or n_processes <= 1:
         return
@@ -154,5 +171,5 @@ def check_processes(physics: PhysicsConfig | None, n_processes: int) -> None:
         raise ConfigError(
             'physics.impl = "c" (MuJoCo C, the CPU default) runs in one host call '
             f"and is not supported across {n_processes} processes; set "
-            '[physics] impl = "jax" (MJX)'
+            '[physics] impl = "mjx"'
         )

@@ -12,7 +12,11 @@
 A sweep keeps these once for the whole batch (one stacked checkpoint) and a
 ``config.json`` and ``metrics.jsonl`` per member under ``<sweep>/runs/<name>/``.
 What a finished run adds (``best.json``, figures, summaries) is
-``cpgevo.artifacts``. Every write is atomic (temporary file, fsync, rename) or
+``cpgevo.artifacts``. This module is also the one reader of a run folder
+for the analyses and for seeding (``read_config``, ``best_files``,
+``read_population``: screen, connections, balance, ``--init-from``), and it
+names the files (``CONFIG_FILE``, ``BEST_FILE``, ``CHECKPOINTS``, ...).
+Every write is atomic (temporary file, fsync, rename) or
 an append of whole lines, so a kill leaves either the old file or the new one;
 a torn last metrics line is dropped on resume. With several processes the
 driver calls these on process 0 alone (``multihost.on_primary``).
@@ -352,11 +356,113 @@ def check_resume_config(
             raise ConfigError(f"{field} cannot change on resume")
 
 
+# --- reading a run folder: best.json, the population -----------------------------
+
+
+def read_config(run_dir: Path) -> tuple[dict, config.RunConfig]:
+    """``config.json`` (``read_record``) and the config it holds (a section the
+    run's cpgevo did not have yet takes its default). Raises
+    ``MissingPathError`` (no folder, no config.json) or ``CheckpointError``
+    (malformed, or not this cpgevo's config), one line each."""
+    run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        raise MissingPathError(f"run folder not found: {run_dir}")
+    path = run_dir / CONFIG_FILE
+    if not path.is_file():
+        raise MissingPathError(f"{run_dir} is not a run folder (no {CONFIG_FILE})")
+    record = read_record(run_dir)
+    try:
+        cfg = config.from_dict(record["config"])
+    except (KeyError, TypeError) as err:
+        raise CheckpointError(f"{path} is malformed: {err}") from None
+    except ConfigError as err:
+        raise CheckpointError(
+            f"{path} does not match this cpgevo's config: {err}"
+        ) from None
+    return record, cfg
+
+
+def best_file(run_dir: Path) -> Path | None:
+    """The run's ``best.json``, None before it has finished."""
+    path = Path(run_dir) / BEST_FILE
+    return path if path.is_file() else None
+
+
+def best_files(run_dir: Path) -> list[tuple[str, Path]]:
+    """``[(member name, best.json)]`` of a run (name ``""``) and of a sweep's
+    members (``runs/<name>/best.json``), in path order."""
+    run_dir = Path(run_dir)
+    paths = sorted([run_dir / BEST_FILE, *run_dir.glob(f"runs/*/{BEST_FILE}")])
+    return [(p.parent.name if p.parent != run_dir else "", p) for p in paths
+            if p.is_file()]  # fmt: skip
+
+
+def has_results(run_dir: Path) -> bool:
+    """Whether ``run_dir`` holds something to read genomes from: a best.json
+    (its own or a sweep member's) or a checkpoints folder."""
+    return bool(best_files(run_dir)) or (Path(run_dir) / CHECKPOINTS).is_dir()
+
+
+@dataclasses.dataclass(frozen=True)
+class Population:
+    """The population of a run folder's newest good checkpoint.
+
+    Attributes:
+        generation: the checkpoint's generation.
+        genes: float32[N, G], or [S, N, G] for a sweep's stacked checkpoint.
+        fitness: float32[N], or [S, N].
+        names: a sweep's member names in checkpoint order (from its
+            ``config.json``; their indices where it does not list them), None
+            for a single run.
+        skipped: ``(generation, reason)`` of each newer checkpoint that did not
+            verify (``checkpoint.restore``).
+    """
+
+    generation: int
+    genes: np.ndarray
+    fitness: np.ndarray
+    names: list[str] | None
+    skipped: list[tuple[int, str]]
+
+    def members(self) -> list[tuple[str, np.ndarray, np.ndarray]]:
+        """``[(member name, genes[N, G], fitness[N])]``; the name is ``""`` for
+        a single run."""
+        if self.names is None:
+            return [("", self.genes, self.fitness)]
+        return [(n, self.genes[i], self.fitness[i]) for i, n in enumerate(self.names)]
+
+
+def read_population(run_dir: Path) -> Population | None:
+    """The newest good checkpoint's population of a run or sweep folder, None
+    where it has no checkpoint. A checkpoint folder whose every step is bad
+    raises ``CheckpointError`` (one line)."""
+    run_dir = Path(run_dir)
+    ckpt = run_dir / CHECKPOINTS
+    if not checkpoint.list_steps(ckpt):
+        return None
+    gen, tree, _, skipped = checkpoint.restore(ckpt)
+    genes = np.asarray(tree.get("genes"), np.float32)
+    fit = np.asarray(tree.get("fitness"), np.float32)
+    names = None
+    if genes.ndim == 3:  # a sweep: members in config order
+        names = [str(i) for i in range(genes.shape[0])]
+        try:
+            runs = read_json(run_dir / CONFIG_FILE).get("runs", [])
+        except (CheckpointError, MissingPathError, AttributeError):
+            runs = []
+        if isinstance(runs, list) and len(runs) == genes.shape[0]:
+            names = [
+                str(r.get("name", i)) if isinstance(r, dict) else str(i)
+                for i, r in enumerate(runs)
+            ]
+    return Population(int(gen), genes, fit, names, list(skipped))
+
+
 # --- seeding a run from another -------------------------------------------------
 
 
 def seed_population(
-    src: Path, n: int, bounds, seed: int
+    src: Path, n: int, bounds, seed: int, log: Callable[[str], None] | None = None
 ) -> tuple[np.ndarray, dict[str, Any]]:
     """The ``n`` best genomes of run folder ``src``'s newest good checkpoint
     (``--init-from``), best first, and what ``config.json`` records of them.
@@ -369,8 +475,10 @@ def seed_population(
     open loop; mutation moves the gains from there); a source with gains
     seeds a run without them by its 53 gait genes. The
     source must be a single run (a sweep's runs share one stacked
-    checkpoint: seed from one run). Raises ``MissingPathError`` /
-    ``ConfigError`` (one line) before anything is written.
+    checkpoint: seed from one run). Newer checkpoints that do not verify
+    are passed over for the newest good one, and ``log`` says so in one line.
+    Raises ``MissingPathError`` / ``ConfigError`` (one line) before anything
+    is written.
     """
     low, high = (np.asarray(b, np.float32) for b in bounds)
     g_run = low.shape[0]
@@ -387,15 +495,13 @@ def seed_population(
             f"--init-from: {src} is a {record['kind']!r} folder; seed from a single "
             "run (`cpgevo evolve`)"
         )
-    ckpt = src / CHECKPOINTS
-    if not checkpoint.list_steps(ckpt):
-        raise ConfigError(f"--init-from: {src} has no checkpoint to seed from")
     try:
-        gen, tree, _, _ = checkpoint.restore(ckpt)
+        pop = read_population(src)
     except CheckpointError as err:
         raise ConfigError(f"--init-from: {err}") from None
-    genes = np.asarray(tree.get("genes"), np.float32)
-    fit = np.asarray(tree.get("fitness"), np.float32)
+    if pop is None:
+        raise ConfigError(f"--init-from: {src} has no checkpoint to seed from")
+    gen, genes, fit = pop.generation, pop.genes, pop.fitness
     g_src = genes.shape[1] if genes.ndim == 2 else -1
     fits = g_src == g_run or (min(g_src, g_run) == genome.N_GENES)
     if genes.ndim != 2 or not fits or fit.shape != (genes.shape[0],):
@@ -420,4 +526,10 @@ def seed_population(
     }
     if g_src != g_run:
         record_out["source_genes"] = int(g_src)
+    if pop.skipped and log is not None:  # config.json records the generation
+        newer = ", ".join(f"{s} ({why})" for s, why in pop.skipped)
+        log(
+            f"cpgevo: --init-from: {src}'s newer checkpoints are unusable: "
+            f"{newer}; seeding from generation {gen}"
+        )
     return out, record_out

@@ -8,11 +8,12 @@ once, and measures how well the 2-D fitness predicts 3-D survival:
    top-K of their checkpointed final populations, genes files, the paper's
    Table IV, and random genomes that walk forward on the walker;
 2. each walks on the 3-D robot with the arms held at 0 from the standing
-   start, in MJX (float32, one vmapped rollout; a fallen robot is put back
-   and the gait goes on, so ``falls`` counts them all) and in MuJoCo C
-   (float64, the same model, options and controller, stopped at the first
-   fall), the servo targets of the same oscillator, joint reading and
-   crossing rule as the walker;
+   start, walked by the backend (``cpgevo.walk3d``): in MJX (float32, one
+   vmapped rollout of the env; a fallen robot is put back and the gait goes
+   on, so ``falls`` counts them all) and in MuJoCo C (float64, the same
+   model, options and controller, scored up to the first fall), the servo
+   targets of the same oscillator, joint reading and crossing rule as the
+   walker;
 3. rows: the 2-D fitness and its six terms under the paper's weights and
    under the stable weights (``fitness.STABLE_WEIGHTS``), the 3-D time to the
    first fall, falls, forward distance before the first fall; and the
@@ -31,11 +32,9 @@ from pathlib import Path
 
 import jax
 import jax.numpy as jnp
-import mujoco
 import numpy as np
 
-from cpgevo import checkpoint, fitness, genome, humanoid, oscillator, walker2d
-from cpgevo.controller import Controller
+from cpgevo import fitness, genome, humanoid, oscillator, runfolder, walk3d, walker2d
 from cpgevo.errors import ConfigError, InputFileError, MissingPathError
 
 DT = oscillator.CONTROL_PERIOD_S
@@ -47,20 +46,8 @@ PHYSICS = ("mjx", "c")
 
 def _population(run_dir: Path):
     """``[(member_name, genes[N, G], fitness[N])]`` of the newest checkpoint."""
-    ck = run_dir / "checkpoints"
-    if not ck.is_dir():
-        return []
-    _, tree, _, _ = checkpoint.restore(ck)
-    genes, fit = np.asarray(tree["genes"]), np.asarray(tree["fitness"])
-    if genes.ndim == 2:
-        return [("", genes, fit)]
-    names = [str(i) for i in range(genes.shape[0])]
-    cfg = run_dir / "config.json"
-    if cfg.is_file():  # a sweep: members in config order
-        runs = json.loads(cfg.read_text()).get("runs", [])
-        if len(runs) == genes.shape[0]:
-            names = [r.get("name", str(i)) for i, r in enumerate(runs)]
-    return [(names[i], genes[i], fit[i]) for i in range(genes.shape[0])]
+    pop = runfolder.read_population(run_dir)
+    return [] if pop is None else pop.members()
 
 
 def check_sources(run_dirs=(), genes_files=()) -> None:
@@ -68,8 +55,7 @@ def check_sources(run_dirs=(), genes_files=()) -> None:
     for rd in map(Path, run_dirs):
         if not rd.is_dir():
             raise MissingPathError(f"run folder not found: {rd}")
-        has_best = (rd / "best.json").is_file() or any(rd.glob("runs/*/best.json"))
-        if not (has_best or (rd / "checkpoints").is_dir()):
+        if not runfolder.has_results(rd):
             raise InputFileError(f"{rd}: no best.json and no checkpoints: not a run")
     for gf in genes_files:
         genome.load_genes(gf)
@@ -97,11 +83,9 @@ def collect_candidates(
         out.append({"label": label, "source": source, "genes": genes})
 
     for rd in map(Path, run_dirs):
-        for best in sorted([rd / "best.json", *rd.glob("runs/*/best.json")]):
-            if best.is_file():
-                member = best.parent.name if best.parent != rd else ""
-                label = f"{rd.name}/{member}" if member else rd.name
-                add(f"{label}:best", str(best), genome.load_genes(best))
+        for member, best in runfolder.best_files(rd):
+            label = f"{rd.name}/{member}" if member else rd.name
+            add(f"{label}:best", str(best), genome.load_genes(best))
         for name, genes, fit in _population(rd) if top_k else ():
             order = np.argsort(np.where(np.isfinite(fit), fit, np.inf))
             taken = 0
@@ -110,7 +94,7 @@ def collect_candidates(
                     break
                 n0 = len(out)
                 label = f"{rd.name}{'/' + name if name else ''}:pop#{rank}"
-                add(label, str(rd / "checkpoints"), genes[i])
+                add(label, str(rd / runfolder.CHECKPOINTS), genes[i])
                 taken += len(out) > n0
     for gf in map(Path, genes_files):
         add(gf.stem, str(gf), genome.load_genes(gf))
@@ -168,209 +152,16 @@ def _forward(genes, config):
 _forward_jit = jax.jit(_forward, static_argnums=(1,))
 
 
-# -- 3-D: MJX --------------------------------------------------------------------
-
-
-def make_evaluator(
-    seconds: float,
-    env_config: humanoid.HumanoidConfig | None = None,
-    keyed: bool = False,
-):
-    """A jitted ``f(genes[B, 53]) -> metrics`` of B robots walking ``seconds``
-    in MJX, and the simulated seconds.
-
-    Arms held at 0; the env resets a fallen robot and the gait goes on, so
-    ``falls`` counts every fall. Metrics per robot: ``falls``,
-    ``first_fall_s`` (``seconds`` if none), ``mean_time_to_fall_s`` (time of the
-    last fall / falls; ``seconds`` if none), ``distance_m`` (root x travelled,
-    summed over resets, as ``humanoid.rollout``), ``forward_m`` (root x at the
-    first fall, or at the end, minus the start), ``lateral_m`` (|y| there).
-    The whole batch is one ``lax.scan`` of ``env.step``, vmapped.
-
-    ``keyed``: ``f(genes, keys)`` with a reset key per robot (for
-    ``env_config.init_noise > 0``); otherwise every robot resets with key 0.
-    """
-    env = humanoid.HumanoidEnv(env_config)
-    n = _n_steps(seconds)
-    t_end = jnp.float32(n * DT)
-
-    def one(genes, key):
-        s0 = env.reset(key, genes)
-        p0 = s0.data.qpos[:3]
-
-        def body(c, _):
-            s, acc = c
-            x_before = s.data.qpos[0]
-            s = env.step(s, jnp.zeros(4, jnp.float32))
-            m = s.metrics
-            fell = m["fell"]
-            first = fell & (acc["falls"] == 0)
-            up = acc["falls"] == 0
-            acc = {
-                "falls": acc["falls"] + fell.astype(jnp.int32),
-                "first_fall_s": jnp.where(first, s.time, acc["first_fall_s"]),
-                "last_fall_s": jnp.where(fell, s.time, acc["last_fall_s"]),
-                "distance_m": acc["distance_m"] + (m["torso_pos"][0] - x_before),
-                # Where the robot was before its first fall (the falling step
-                # itself included: its metrics precede the reset).
-                "pos_up": jnp.where(up, m["torso_pos"], acc["pos_up"]),
-            }
-            return (s, acc), None
-
-        acc0 = {
-            "falls": jnp.zeros((), jnp.int32),
-            "first_fall_s": t_end,
-            "last_fall_s": jnp.zeros((), jnp.float32),
-            "distance_m": jnp.zeros((), jnp.float32),
-            "pos_up": s0.metrics["torso_pos"],
-        }
-        (_, acc), _ = jax.lax.scan(body, (s0, acc0), None, length=n)
-        falls = acc["falls"]
-        return {
-            "falls": falls,
-            "first_fall_s": acc["first_fall_s"],
-            "mean_time_to_fall_s": jnp.where(
-                falls > 0, acc["last_fall_s"] / jnp.maximum(falls, 1), t_end
-            ),
-            "distance_m": acc["distance_m"],
-            "forward_m": acc["pos_up"][0] - p0[0],
-            "lateral_m": jnp.abs(acc["pos_up"][1] - p0[1]),
-        }
-
-    if keyed:
-        return jax.jit(jax.vmap(one)), float(n * DT)
-
-    def unkeyed(genes):
-        return jax.vmap(lambda g: one(g, jax.random.key(0)))(genes)
-
-    return jax.jit(unkeyed), float(n * DT)
-
-
-def evaluate_padded(f, genes: np.ndarray, batch: int) -> dict:
-    """Run ``f`` over ``genes[M, 53]`` in batches of exactly ``batch`` (the last
-    padded with copies), so one compiled shape serves every call."""
-    genes = np.asarray(genes, np.float32)
-    parts = []
-    for i in range(0, len(genes), batch):
-        g = genes[i : i + batch]
-        pad = batch - len(g)
-        if pad:
-            g = np.concatenate([g, np.repeat(g[-1:], pad, 0)])
-        r = jax.device_get(f(jnp.asarray(g)))
-        parts.append({k: np.asarray(v)[: batch - pad] for k, v in r.items()})
-    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
-
-
-def _n_steps(seconds: float) -> int:
-    if not (np.isfinite(seconds) and seconds > 0):
-        raise ConfigError(f"seconds must be positive, got {seconds}")
-    return max(1, int(round(seconds / DT)))
-
-
-# -- 3-D: MuJoCo C -------------------------------------------------------------
-
-
-def servo_targets(env: humanoid.HumanoidEnv, genes, n_steps: int) -> np.ndarray:
-    """The leg servo targets ``[N, n_steps, 12]`` that ``env`` gives its legs
-    (oscillator from rest, the env's joint reading and crossing rule)."""
-    return np.asarray(
-        _targets_jit(
-            jnp.asarray(genes, jnp.float32),
-            env.osc_params,
-            env.config.reading,
-            env.feet,
-            n_steps,
-        )  # fmt: skip
-    )
-
-
-def _targets(genes, osc, reading, feet, n_steps):
-    legs = Controller(osc=osc, reading=reading, feet=feet)
-    return legs.rollout_genes(genes, n_steps)  # as the 3-D fitness computes them
-
-
-_targets_jit = jax.jit(_targets, static_argnums=(2, 4))
-
-
-def c_first_fall(
-    genes,
-    seconds: float,
-    env_config: humanoid.HumanoidConfig | None = None,
-    noise: float = 0.0,
-    seed: int = 0,
-) -> dict:
-    """The same walk in MuJoCo C (float64), stopped at the first fall.
-
-    Arms at 0, the ``stand`` keyframe plus, with ``noise > 0``, Gaussian noise
-    of that many rad on every joint (one NumPy stream per robot from
-    ``seed``). Returns ``first_fall_s``, ``fell`` (bool), ``forward_m`` and
-    ``lateral_m`` (root at the first fall or the end, from the start), each
-    ``[N]``. The fall test is the env's (tilt, height).
-    """
-    env = humanoid.HumanoidEnv(env_config)
-    genes = np.atleast_2d(np.asarray(genes, np.float32))
-    targets = servo_targets(env, genes, _n_steps(seconds))
-    return c_walk(env, targets, noise, seed)
-
-
-def perturbed_stands(robot, n: int, noise: float = 0.0, seed: int = 0) -> np.ndarray:
-    """``qpos[n, nq]``: the ``stand`` keyframe plus, with ``noise > 0``,
-    Gaussian noise of that many rad on every leg and arm joint (robot ``i``
-    from the NumPy stream ``[seed, i]``): the starts of :func:`c_walk`."""
-    qpos = np.tile(np.asarray(robot.stand_qpos, np.float64), (n, 1))
-    if noise > 0:
-        joints = np.concatenate([robot.leg_qpos_adr, robot.arm_qpos_adr])
-        for i in range(n):
-            rng = np.random.default_rng([seed, i])
-            qpos[i, joints] += noise * rng.standard_normal(len(joints))
-    return qpos
-
-
-def c_walk(env: humanoid.HumanoidEnv, targets, noise: float = 0.0, seed: int = 0):
-    """MuJoCo C walks of given leg servo targets ``[N, T, 12]`` (arms at 0),
-    stopped at the first fall; what :func:`c_first_fall` returns."""
-    targets = np.asarray(targets, np.float64)
-    n = targets.shape[1]
-    r, cfg = env.robot, env.config
-    m = env.make_mj_model(cfg, r)
-    d = mujoco.MjData(m)
-    cos_tilt = np.cos(cfg.fall_tilt)
-    qpos0 = perturbed_stands(r, len(targets), noise, seed)
-    out = {
-        k: np.zeros(len(targets)) for k in ("first_fall_s", "forward_m", "lateral_m")
-    }
-    out["fell"] = np.zeros(len(targets), bool)
-    for i in range(len(targets)):
-        mujoco.mj_resetData(m, d)
-        d.qpos[:] = qpos0[i]
-        mujoco.mj_forward(m, d)
-        start = d.qpos[:2].copy()
-        t_fall, fell = n * DT, False
-        for t in range(n):
-            d.ctrl[:] = 0.0
-            d.ctrl[r.leg_actuator] = targets[i, t]
-            mujoco.mj_step(m, d, nstep=cfg.n_substeps)
-            q = d.sensordata[r.quat_adr : r.quat_adr + 4]
-            upright = 1.0 - 2.0 * (q[1] ** 2 + q[2] ** 2)
-            if upright < cos_tilt or d.qpos[2] < cfg.fall_height:
-                t_fall, fell = (t + 1) * DT, True
-                break
-        out["first_fall_s"][i] = t_fall
-        out["fell"][i] = fell
-        out["forward_m"][i] = d.qpos[0] - start[0]
-        out["lateral_m"][i] = abs(d.qpos[1] - start[1])
-    return out
-
-
 def time_to_fall(genes, seconds: float, physics: str = "c") -> np.ndarray:
     """Time (s) to the first fall of each of ``genes[N, 53]`` from the standing
-    start, arms at 0 (``seconds`` if it does not fall)."""
+    start, arms at 0 (``seconds`` if it does not fall), walked by the backend
+    (``walk3d.c_first_fall`` or ``walk3d.mjx_walks``)."""
     if physics == "c":
-        return c_first_fall(genes, seconds)["first_fall_s"]
+        return walk3d.c_first_fall(genes, seconds)["first_fall_s"]
     if physics == "mjx":
-        f, _ = make_evaluator(seconds)
+        f, _ = walk3d.mjx_walks(seconds)
         genes = np.atleast_2d(np.asarray(genes, np.float32))
-        return evaluate_padded(f, genes, len(genes))["first_fall_s"]
+        return walk3d.evaluate_padded(f, genes, len(genes))["first_fall_s"]
     raise ConfigError(f"physics must be one of {PHYSICS}, got {physics!r}")
 
 
@@ -425,7 +216,7 @@ class ScreenSettings:
     )
 
     def __post_init__(self):
-        _n_steps(self.seconds)
+        walk3d.n_steps(self.seconds)
         if not isinstance(self.batch, int) or self.batch < 1:
             raise ConfigError(f"batch must be a positive integer, got {self.batch}")
         for p in self.physics:
@@ -458,13 +249,15 @@ def screen(candidates, settings: ScreenSettings, out_dir=None, log=None) -> dict
     if "mjx" in settings.physics:
         log(f"MJX: {len(genes)} genomes x {settings.seconds:g} s")
         t0 = time.time()
-        f, _ = make_evaluator(settings.seconds, env_config)
-        results["mjx"] = evaluate_padded(f, genes, min(settings.batch, len(genes)))
+        f, _ = walk3d.mjx_walks(settings.seconds, env_config)
+        results["mjx"] = walk3d.evaluate_padded(
+            f, genes, min(settings.batch, len(genes))
+        )
         wall["mjx"] = time.time() - t0
     if "c" in settings.physics:
         log(f"MuJoCo C: {len(genes)} genomes x {settings.seconds:g} s")
         t0 = time.time()
-        results["c"] = c_first_fall(genes, settings.seconds, env_config)
+        results["c"] = walk3d.c_first_fall(genes, settings.seconds, env_config)
         wall["c"] = time.time() - t0
     rows = []
     for i, c in enumerate(candidates):
@@ -501,7 +294,7 @@ def screen(candidates, settings: ScreenSettings, out_dir=None, log=None) -> dict
     }
     record = {
         "what": "3-D screening: arms at 0, standing start (beyond the paper)",
-        "seconds": float(_n_steps(settings.seconds) * DT),
+        "seconds": float(walk3d.n_steps(settings.seconds) * DT),
         "physics": list(results),
         "reading": cfg.reading,
         "foot_clearance": cfg.foot_clearance,

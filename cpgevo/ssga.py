@@ -24,6 +24,13 @@ population, evaluates them as one batch and lets them replace the ``k`` worst:
   replaced twice and the best always survives (elitism: the best fitness never
   gets worse). ``k = 1`` is exactly the paper's form.
 
+For ``k = 1`` the children of ``B`` coming generations can be made at once
+(``propose``: each with its own generation's keys and annealing, crossed with
+the current best) and kept in order while they are the sequential run's
+(``still_exact``: the best unchanged, the partner's slot not overwritten since;
+``accept`` does the generation's replacement), so a driver can walk them as
+one batch and get the sequential run's states.
+
 This module works on genes and fitness values, whatever computed them: it never
 imports the fitness, the walker or the genome layout. The population axis is the
 leading array axis everywhere and there are no host loops over individuals.
@@ -32,6 +39,7 @@ leading array axis everywhere and there are no host loops over individuals.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Callable
 
 import jax
@@ -223,14 +231,28 @@ def ask(
     """
     key, key_sel, key_cross, key_mut = jax.random.split(state.key, 4)
     best, partners, worst = select(key_sel, state.fitness, config.n_children)
-    children, from_partner = crossover(
-        key_cross, state.genes[best], state.genes[partners], config.r_max
+    children = _breed(
+        key_cross,
+        key_mut,
+        state.genes[best],
+        state.genes[partners],
+        state.generation,
+        config,
+        low,
+        high,
     )
-    anneal = annealing(state.generation, config.n_generations)
+    return children, worst, state.replace(key=key)
+
+
+def _breed(key_cross, key_mut, best, partners, generation, config, low, high):
+    """Crossover, mutation (Eq. 14) and clipping of the children of one
+    generation: best float32[G], partners float32[k, G] -> children[k, G]."""
+    children, from_partner = crossover(key_cross, best, partners, config.r_max)
+    anneal = annealing(generation, config.n_generations)
     children = mutate(
         key_mut, children, from_partner, config.alpha, config.beta, anneal
     )
-    return clip(children, low, high), worst, state.replace(key=key)
+    return clip(children, low, high)
 
 
 def tell(
@@ -303,3 +325,97 @@ def run(
         return generation(s, evaluate, config, low, high)
 
     return jax.lax.scan(body, state, None, length=n)
+
+
+# --- speculative k = 1 generations -------------------------------------------
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Proposal:
+    """The children of ``B`` coming ``k = 1`` generations, made from one state.
+
+    Attributes:
+        children: float32[B, G] the child of generation ``t + i``, made with
+            that generation's own random numbers and the state's best.
+        partners: int32[B] the random partner's slot of each child.
+        best: int32[] the best individual all ``B`` children were crossed with.
+        keys: PRNG keys[B], the state's key after generation ``t + i``.
+    """
+
+    children: jax.Array
+    partners: jax.Array
+    best: jax.Array
+    keys: jax.Array
+
+
+def propose(
+    state: SSGAState, config: SSGAConfig, low: jax.Array, high: jax.Array, width: int
+) -> Proposal:
+    """The children of generations ``t .. t + width - 1`` of a ``k = 1`` run,
+    each exactly what ``ask`` would make at its generation provided that the
+    best individual and the child's partner slot are still those of ``state``
+    by then (:func:`still_exact`).
+
+    The key chain is ``ask``'s: generation ``t + i`` splits the key left by
+    generation ``t + i - 1`` into (next key, selection, crossover, mutation).
+    """
+    if config.n_children != 1:
+        raise ValueError(f"propose is for k = 1 runs, got k = {config.n_children}")
+
+    def next_key(key, _):
+        key, key_sel, key_cross, key_mut = jax.random.split(key, 4)
+        return key, (key, key_sel, key_cross, key_mut)
+
+    _, (keys, keys_sel, keys_cross, keys_mut) = jax.lax.scan(
+        next_key, state.key, None, length=width
+    )
+    n = state.fitness.shape[0]
+    best = argbest(state.fitness)
+    # select's draw of one partner, with each generation's own selection key.
+    draw = functools.partial(jax.random.randint, shape=(1,), minval=0, maxval=n)
+    partners = jax.vmap(lambda k: draw(k, dtype=jnp.int32))(keys_sel)
+    generations = state.generation + jnp.arange(width, dtype=jnp.int32)
+
+    def breed(key_cross, key_mut, partner, generation):
+        return _breed(
+            key_cross,
+            key_mut,
+            state.genes[best],
+            state.genes[partner],
+            generation,
+            config,
+            low,
+            high,
+        )[0]
+
+    children = jax.vmap(breed)(keys_cross, keys_mut, partners, generations)
+    return Proposal(children=children, partners=partners[:, 0], best=best, keys=keys)
+
+
+def still_exact(
+    state: SSGAState, proposal: Proposal, i: jax.Array, written: jax.Array
+) -> jax.Array:
+    """Whether child ``i`` of ``proposal`` is the one the sequential run makes
+    from ``state``: the best is unchanged (the best's slot is never replaced)
+    and no child accepted since the proposal overwrote the partner's slot
+    (``written`` bool[N] marks those slots)."""
+    return (argbest(state.fitness) == proposal.best) & ~written[proposal.partners[i]]
+
+
+def accept(
+    state: SSGAState,
+    proposal: Proposal,
+    i: jax.Array,
+    fitness: jax.Array,
+    terms: jax.Array,
+) -> tuple[SSGAState, jax.Array]:
+    """Generation ``t`` done with the evaluated child ``i`` of ``proposal``
+    (``fitness[1]``, ``terms[1, n_terms]``), as ``generation`` would do it;
+    only valid where :func:`still_exact` holds. Returns ``(state, worst[])``,
+    the slot replaced."""
+    masked = state.fitness.at[proposal.best].set(-jnp.inf)
+    worst = _argworst(masked)[None].astype(jnp.int32)
+    child = jax.lax.dynamic_slice_in_dim(proposal.children, i, 1)
+    state = state.replace(key=proposal.keys[i])
+    return tell(state, child, fitness, terms, worst), worst[0]

@@ -33,7 +33,7 @@ from cpgevo import (
     humanoid,
     jaxcache,
     oscillator,
-    screen,
+    walk3d,
     walker2d,
 )
 from cpgevo.robot import foot_geometry, load_robot
@@ -80,8 +80,8 @@ def table(genes, starts: int = 8, noise: float = 0.02, seconds: float = 10.0):
         free = [float(x) for x in _walk(ys, mu, r, False, config)]
         rule = [float(x) for x in _walk(ys, mu, r, True, config)]
         q3 = np.asarray(gait.leg_targets(ys3[1:], mu, r, env.feet))[None]
-        stand = screen.c_walk(env, q3)["first_fall_s"][0]
-        noisy = screen.c_walk(env, np.repeat(q3, starts, 0), noise, seed=1)
+        stand = walk3d.c_walk(env, q3)["first_fall_s"][0]
+        noisy = walk3d.c_walk(env, np.repeat(q3, starts, 0), noise, seed=1)
         rows.append((r, free, rule, stand, float(np.median(noisy["first_fall_s"]))))
     return rows
 

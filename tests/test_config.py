@@ -219,6 +219,22 @@ def test_cli_print_config(capsys):
     assert data["evolution"]["seed"] == 5 and data["evolution"]["population"] == 5000
 
 
+@pytest.mark.parametrize("flag", ["3d", "mjx"])
+def test_cli_physics_names_the_robot_and_keeps_the_old_name(capsys, flag):
+    """``--physics 3d`` asks for the 3-D robot; ``mjx``, the old spelling,
+    means the same; the config written says ``3d``."""
+    argv = ["evolve", "--preset", "quick", "--physics", flag, "--print-config"]
+    assert cli.main(argv) == 0
+    data = tomllib.loads(capsys.readouterr().out)
+    assert data["physics"]["kind"] == "3d" and data["physics"]["impl"] == "auto"
+    cfg = config.from_dict({"preset": "quick3d", "physics": {"impl": "jax"}})
+    assert cfg.physics.three_d and cfg.physics.impl == "mjx"
+    assert config.preset("quick3d").physics.kind == "3d"
+    with pytest.raises(SystemExit):
+        cli.main(["evolve", "--help"])
+    assert "mjx, the old name, means 3d" in " ".join(capsys.readouterr().out.split())
+
+
 def test_cli_help_names_every_key(capsys):
     with pytest.raises(SystemExit):
         cli.main(["evolve", "--help"])

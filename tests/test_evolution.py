@@ -130,6 +130,9 @@ def test_resume_after_kill_and_corrupt_latest(tmp_path):
     [(signal.SIGINT, evolution.EXIT_SIGINT), (signal.SIGTERM, evolution.EXIT_SIGTERM)],
 )
 def test_signal_checkpoints_and_resumes(tmp_path, signum, code):
+    # The run restores the handlers it found: SIG_IGN where the tests were
+    # started in the background (`make test &`, nohup), Python's own otherwise.
+    before = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
     run(tiny(), tmp_path / "a")
     sent = []
 
@@ -146,8 +149,7 @@ def test_signal_checkpoints_and_resumes(tmp_path, signum, code):
     assert "cpgevo resume" in res.message
     assert again(tmp_path / "b").status == "finished"
     assert_same_run(tmp_path / "a", tmp_path / "b")
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
-    assert signal.getsignal(signal.SIGTERM) == signal.SIG_DFL
+    assert {s: signal.getsignal(s) for s in before} == before
 
 
 def test_resume_refuses_config_change_with_diff(tmp_path):
@@ -399,3 +401,101 @@ def test_progress_fn_sees_every_chunk_and_the_resume(tmp_path):
     seen.clear()
     again(tmp_path / "r", progress_fn=lambda g, m: seen.append((g, m)))
     assert [g for g, _ in seen] == [20, 25, 30]
+
+
+# --- the 3-D name, the run-folder reader, seeding from a damaged run ------------
+
+
+def toy9(genes, fparams, fitness_config, osc):
+    """``toy`` with the three 3-D terms after its six (zeros)."""
+    fit, terms = toy(genes, fparams, fitness_config, osc)
+    return fit, jnp.concatenate([terms, jnp.zeros((terms.shape[0], 3))], axis=1)
+
+
+def tiny3d():
+    return tiny(physics={"kind": "3d", "impl": "c", "seconds": 1.5, "starts": 2})
+
+
+def test_old_3d_config_json_still_resumes(tmp_path):
+    """A config.json written when the 3-D robot was spelled by its engine
+    (``kind = "mjx"``, ``impl = "jax"``) resumes as the same run."""
+    kw = dict(progress=False, evaluator=toy9, log=lambda s: None)
+    a, b = tmp_path / "a", tmp_path / "b"
+    evolution.evolve(tiny3d(), a, until=20, **kw)
+    record = json.loads((a / "config.json").read_text())
+    assert record["config"]["physics"]["kind"] == "3d"  # the new name is written
+    evolution.evolve(tiny3d(), b, until=10, **kw)
+    old = json.loads((b / "config.json").read_text())
+    old["config"]["physics"].update(kind="mjx", impl="jax")
+    (b / "config.json").write_text(json.dumps(old))
+    res = evolution.resume(b, until=20, **kw)
+    assert res.status == "stopped" and res.generation == 20
+    ta, tb = final_state(a), final_state(b)
+    for k in ta:
+        np.testing.assert_array_equal(ta[k], tb[k], err_msg=k)
+    stored = config.from_dict(old["config"])
+    assert stored.physics.kind == "3d" and stored.physics.impl == "mjx"
+
+
+def test_run_folder_reader(tmp_path):
+    d = tmp_path / "r"
+    run(tiny(), d)
+    pop = runfolder.read_population(d)
+    state = final_state(d)
+    assert pop.generation == 30 and pop.names is None and pop.skipped == []
+    np.testing.assert_array_equal(pop.genes, state["genes"])
+    [(name, genes, fit)] = pop.members()
+    assert name == "" and genes.shape == (12, 53) and fit.shape == (12,)
+    assert runfolder.best_files(d) == [("", d / runfolder.BEST_FILE)]
+    record, cfg = runfolder.read_config(d)
+    assert record["kind"] == "run" and cfg == tiny()
+    assert runfolder.read_population(tmp_path) is None
+    assert not runfolder.has_results(tmp_path)
+    s = tmp_path / "s"
+    kw = dict(progress=False, evaluator=toy, log=lambda s: None)
+    evolution.run_sweep(sweep_cfg(), s, **kw)
+    sweep_pop = runfolder.read_population(s)
+    assert sweep_pop.names == ["table3", "speed"] and sweep_pop.genes.shape[0] == 2
+    assert [m for m, _ in runfolder.best_files(s)] == ["speed", "table3"]
+
+
+def test_init_from_a_damaged_newest_checkpoint_says_so(tmp_path):
+    src = tmp_path / "src"
+    run(tiny(), src)
+    (src / "checkpoints" / "30" / "meta.json").write_text("garbage")
+    messages = []
+    dst = tmp_path / "dst"
+    evolution.evolve(
+        tiny(evolution={"generations": 5}),
+        dst,
+        progress=False,
+        evaluator=toy,
+        log=messages.append,
+        init_from=src,
+    )
+    said = [m for m in messages if "--init-from" in m]
+    assert len(said) == 1 and "\n" not in said[0]
+    assert "checkpoints are unusable: 30" in said[0]
+    assert said[0].endswith("seeding from generation 20")
+    record = json.loads((dst / "config.json").read_text())
+    assert record["init_from"]["generation"] == 20
+    messages.clear()  # a source whose newest checkpoint is good: no word
+    evolution.evolve(
+        tiny(evolution={"generations": 5}),
+        tmp_path / "ok",
+        progress=False,
+        evaluator=toy,
+        log=messages.append,
+        init_from=dst,
+    )
+    assert messages and not [m for m in messages if "--init-from" in m]
+
+
+def test_walks_too_big_name_the_physics_setting(tmp_path, monkeypatch):
+    monkeypatch.setattr(memory, "available_memory", lambda: 8 * 2**30)
+    memory.check_memory(tiny3d())
+    big = tiny(physics={"kind": "3d", "starts": 100_000_000})
+    with pytest.raises(ConfigError, match=r"^physics\.starts = 100,000,000 x") as e:
+        evolution.evolve(big, tmp_path / "r", progress=False, evaluator=toy9)
+    assert "evolution.population" not in str(e.value)
+    assert not (tmp_path / "r").exists()

@@ -29,7 +29,6 @@ from cpgevo import (
     genome,
     physics,
     runfolder,
-    screen,
     walk3d,
 )
 from cpgevo.errors import ConfigError, MissingPathError
@@ -68,30 +67,6 @@ def fixture_genes():
 
 
 # -- the evaluator against the references ----------------------------------------
-
-
-def test_c_walks_are_screen_c_walk(fixture_genes):
-    """The evaluator's MuJoCo C rollout is `screen.c_walk`'s walk: same first
-    fall (to the control cycle) and forward distance, from the standing start."""
-    fc = fitness.default_config()
-    ec = fitness3d.env_config(fc)
-    env = walk3d.env(ec)
-    targets = screen.servo_targets(env, fixture_genes, 150)
-    ref = screen.c_walk(env, targets)
-    n = len(fixture_genes)
-    obs = walk3d.c_physics(ec).run(
-        np.tile(env.robot.stand_qpos, (n, 1)), np.zeros((n, env.mj_model.nv)), targets
-    )
-    cos = np.cos(ec.fall_tilt)
-    for i in range(n):
-        fell = (obs[i, :, 4] < cos) | (obs[i, :, 2] < ec.fall_height)
-        first = (np.argmax(fell) + 1) * 0.01 if fell.any() else 1.5
-        assert first == pytest.approx(ref["first_fall_s"][i])
-        end = np.argmax(fell) if fell.any() else -1
-        x0 = env.robot.stand_qpos[0]
-        assert obs[i, end, 0] - x0 == pytest.approx(ref["forward_m"][i], abs=1e-6)
-    # The fixture pair: the 3-D gait stays up, the paper preset's best falls.
-    assert not ref["fell"][0] and ref["fell"][1]
 
 
 def test_evaluator_scores_survival_and_progress(fixture_genes):
@@ -164,7 +139,7 @@ def run3d(tmp_path_factory, planar_run):
 
 def test_3d_run_is_seeded_and_records_it(run3d, planar_run):
     record = json.loads((run3d / "config.json").read_text())
-    assert record["config"]["physics"]["kind"] == "mjx"
+    assert record["config"]["physics"]["kind"] == "3d"
     seed = record["init_from"]
     assert seed["path"] == str(planar_run.resolve())
     assert (seed["taken"], seed["sampled"]) == (6, 0)
@@ -324,7 +299,7 @@ def test_presets_and_experiment_configs_load():
 @pytest.mark.parametrize(
     "section, message",
     [
-        ({"kind": "bullet"}, "physics.kind must be one of planar, mjx"),
+        ({"kind": "bullet"}, "physics.kind must be one of planar, 3d"),
         ({"starts": 0}, "physics.starts must be at least 1"),
         ({"seconds": 0.015}, "positive multiple of the 0.01 s control period"),
         ({"seconds": -1.0}, "positive multiple"),
@@ -469,9 +444,9 @@ def test_c_physics_refuses_several_processes():
     cfg = tiny3d()
     physics.check_processes(cfg.physics, 1)
     physics.check_processes(config.preset("quick").physics, 4)  # planar: fine
-    with pytest.raises(ConfigError, match='impl = "jax"'):
+    with pytest.raises(ConfigError, match='impl = "mjx"'):
         physics.check_processes(cfg.physics, 2)
-    physics.check_processes(tiny3d(physics={"impl": "jax"}).physics, 2)
+    physics.check_processes(tiny3d(physics={"impl": "mjx"}).physics, 2)
 
 
 def test_show_reports_a_corrupt_walk_check(tmp_path, run3d):

@@ -138,3 +138,49 @@ def test_feedback_gains_tiny(capsys):
         physics.PhysicsConfig(kind="mjx", impl="c", seconds=0.5, starts=1),
     )
     assert float(first.split("|")[2]) == pytest.approx(plain["fitness"][0], abs=2e-3)
+
+
+@pytest.mark.slow
+def test_screen_3d_tiny(tmp_path, capsys):
+    """experiments/screen_3d.py: the screening of a planar run's genomes in
+    MuJoCo C, then the driver's 3-D evolution seeded from that run (its best
+    first), with the end-of-run check in MuJoCo C."""
+    import numpy as np
+    import screen_3d
+
+    from cpgevo import checkpoint, config, evolution
+
+    planar = tmp_path / "planar"
+    cfg = config.from_dict(
+        {
+            "preset": "quick",
+            "evolution": {"population": 8, "generations": 2, "seed": 1},
+            "run": {"chunk": 2, "checkpoint_every": 2, "figures": False},
+            "fitness": {"n_steps": 20, "warmup_steps": 5},
+        }
+    )
+    evolution.evolve(cfg, planar, progress=False, log=lambda s: None)
+    out = tmp_path / "s3d"
+    fixture = ROOT / "tests" / "fixtures" / "walking_genome.json"
+    argv = ["--out", str(out), "--runs", str(planar), "--genes", str(fixture),
+            "--top-k", "2", "--seconds", "0.3", "--physics", "c",
+            "--population", "6", "--generations", "2", "--set",
+            "evolution.children=2", "run.chunk=2", "run.checkpoint_every=2",
+            "run.figures=false", "fitness.warmup_steps=10", "physics.seconds=0.3",
+            "physics.starts=2", 'physics.impl="c"']  # fmt: skip
+    assert screen_3d.main(argv, progress=False) == 0
+    rec = json.loads((out / "screening.json").read_text())
+    labels = [r["label"] for r in rec["rows"]]
+    assert "planar:best" in labels and "walking_genome" in labels
+    assert rec["physics"] == ["c"] and rec["seconds"] == pytest.approx(0.3)
+    assert "| rank | genome |" in capsys.readouterr().out
+    run = out / "evolve"
+    record = json.loads((run / "config.json").read_text())
+    assert record["init_from"]["path"] == str(planar.resolve())
+    assert record["config"]["physics"]["kind"] == "3d"
+    src = checkpoint.restore(planar / "checkpoints")[1]
+    gen0 = checkpoint.restore(run / "checkpoints", step=0)[1]
+    best = src["genes"][np.argmin(src["fitness"])]
+    np.testing.assert_array_equal(gen0["genes"][0], best)
+    assert json.loads((run / "best.json").read_text())["generation"] == 2
+    assert (run / "walk_check.json").is_file()

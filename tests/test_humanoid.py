@@ -18,7 +18,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from cpgevo import gait, genome, humanoid, oscillator
+from cpgevo import gait, genome, humanoid, oscillator, walk3d
 from cpgevo.errors import ConfigError
 
 N_COMPARE = 300  # control cycles (3 s) of the MJX-vs-C comparison
@@ -48,7 +48,7 @@ def rollout20(env):
 @pytest.fixture(scope="module")
 def physics_scan(env):
     """Jitted: ``(data, ctrl[n, nu]) -> qpos[n, nq]`` after each cycle."""
-    return humanoid.physics_rollout(env)
+    return walk3d.mjx_ctrl_rollout(env)
 
 
 # -- config -----------------------------------------------------------------
@@ -193,7 +193,7 @@ def test_fall_is_counted_and_reset(env, step, state0):
 
 
 def test_fall_thresholds(env, state0):
-    fallen = jax.jit(env._fallen)
+    fallen = jax.jit(env.fallen)
     data = state0.data
     assert not bool(fallen(data))
     low = data.replace(qpos=data.qpos.at[2].set(env.config.fall_height - 0.01))
@@ -272,8 +272,8 @@ def test_mjx_matches_mujoco_c_standing_motion(env, physics_scan):
     """3 s of squats and arm swings: MJX (float32, CG, sparse) against C
     (float64, the same options). Stated tolerance: 5 mm, 0.01 rad."""
     ctrl = _squat_and_swing(env, N_COMPARE)
-    q_mjx = np.asarray(physics_scan(env._stand_data, jnp.asarray(ctrl)))
-    q_c = humanoid.c_rollout(env, ctrl)
+    q_mjx = np.asarray(physics_scan(env.stand_data, jnp.asarray(ctrl)))
+    q_c = walk3d.c_rollout(env, ctrl)
     assert q_c[:, 2].min() > 0.2  # it stayed up
     np.testing.assert_allclose(q_mjx[:, :3], q_c[:, :3], atol=5e-3)
     np.testing.assert_allclose(q_mjx[:, 7:], q_c[:, 7:], atol=1e-2)
@@ -286,8 +286,8 @@ def test_mjx_matches_mujoco_c_paper_gait(env, physics_scan):
     ys, _ = oscillator.simulate(W, env.osc_params, N_COMPARE)
     ctrl = np.zeros((N_COMPARE, env.mj_model.nu), np.float32)
     ctrl[:, env.robot.leg_actuator] = np.asarray(gait.leg_targets(ys, mu))
-    q_mjx = np.asarray(physics_scan(env._stand_data, jnp.asarray(ctrl)))[:50]
-    q_c = humanoid.c_rollout(env, ctrl[:50])
+    q_mjx = np.asarray(physics_scan(env.stand_data, jnp.asarray(ctrl)))[:50]
+    q_c = walk3d.c_rollout(env, ctrl[:50])
     np.testing.assert_allclose(q_mjx[:, :3], q_c[:, :3], atol=5e-3)
     np.testing.assert_allclose(q_mjx[:, 7:], q_c[:, 7:], atol=1e-2)
 
@@ -318,7 +318,7 @@ def test_guard_detects_the_hazard(env):
     m.opt.solver = mujoco.mjtSolver.mjSOL_NEWTON
     m.opt.jacobian = mujoco.mjtJacobian.mjJAC_DENSE
     mx = mujoco.mjx.put_model(m, impl="jax")
-    data = jax.tree.map(lambda x: x[None], env._stand_data)
+    data = jax.tree.map(lambda x: x[None], env.stand_data)
     with jax.numpy_rank_promotion("allow"):
         fn = jax.jit(jax.vmap(lambda d: mujoco.mjx.step(mx, d)))
         text = fn.lower(data).as_text()

@@ -432,10 +432,11 @@ def test_real_write_failure_is_one_line_and_resumable(reference, tmp_path):
     cfg.write_text(TINY_TOML.replace("log_every = 4", f"log_every = {TOTAL}"))
     # The compile cache is read but never written under the limit (an entry
     # cut at LIMIT would poison it): nothing is big enough to be stored.
-    # LIMIT lets config.json (1296 bytes with the [physics] section and its
-    # feedback keys) through and stops the first checkpoint (orbax's
-    # _METADATA alone is 1319 bytes, its largest data file 1874; measured).
-    limit = 1306
+    # LIMIT lets config.json (1348 bytes with the [physics] section, its
+    # feedback keys and evolution.speculative*) through and stops the first
+    # checkpoint (orbax's largest data file is 1874 bytes; measured), with
+    # room on both sides for a few more config keys.
+    limit = 1600
     cache = Path(
         os.environ.get("CPGEVO_JAX_CACHE", Path.home() / ".cache" / "cpgevo" / "jax")
     )

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import scipy.stats
 
-from cpgevo import cli, fitness, genome, screen
+from cpgevo import cli, fitness, genome, screen, walk3d
 
 FIXTURE = Path(__file__).parent / "fixtures" / "walking_genome.json"
 SECONDS = 2.0  # Table IV falls within it in both physics (standing start)
@@ -55,11 +55,11 @@ def test_random_walkers_walk_forward():
 
 def test_c_rollout_falls_and_noise_is_seeded():
     genes = np.stack([genome.paper_genome()] * 2)
-    clean = screen.c_first_fall(genes, SECONDS)
+    clean = walk3d.c_first_fall(genes, SECONDS)
     assert np.all(clean["fell"]) and np.all(clean["first_fall_s"] < SECONDS)
     assert clean["first_fall_s"][0] == clean["first_fall_s"][1]  # deterministic
-    a = screen.c_first_fall(genes, SECONDS, noise=0.02, seed=1)
-    b = screen.c_first_fall(genes, SECONDS, noise=0.02, seed=1)
+    a = walk3d.c_first_fall(genes, SECONDS, noise=0.02, seed=1)
+    b = walk3d.c_first_fall(genes, SECONDS, noise=0.02, seed=1)
     np.testing.assert_array_equal(a["first_fall_s"], b["first_fall_s"])
     np.testing.assert_array_equal(a["forward_m"], b["forward_m"])
     assert a["forward_m"][0] != a["forward_m"][1]  # one stream per robot
@@ -118,7 +118,7 @@ def test_the_3d_fixture_walks_in_mujoco_c():
     arms at 0, from perturbed starts: the reading, the crossing rule and the
     humanoid's servo targets together (a change to any of them shows here)."""
     g = genome.load_genes(Path(__file__).parent / "fixtures" / "walking_genome_3d.json")
-    r = screen.c_first_fall(np.stack([g] * 4), 5.0, noise=0.02, seed=0)
+    r = walk3d.c_first_fall(np.stack([g] * 4), 5.0, noise=0.02, seed=0)
     assert not np.any(r["fell"])
     assert np.all(r["forward_m"] / 5.0 > 0.08)
     assert np.all(r["lateral_m"] < 0.1)

@@ -1,5 +1,7 @@
 """Tests of the SSGA operators (Eq. 14) against hand-computed cases."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -199,3 +201,53 @@ def test_select_properties(fitness, data):
     kept = [i for i in range(len(fitness)) if i not in worst and i != int(best)]
     if kept:
         assert max(float(f[i]) for i in kept) <= min(float(f[i]) for i in worst)
+
+
+def test_propose_makes_each_generations_ask_child():
+    # With the population untouched, generation t + i's ask (its key and t)
+    # makes child i of the proposal: the same keys, partner and bits.
+    config = ssga.SSGAConfig(n_generations=50)
+    state = make_state(n=16).replace(generation=jnp.int32(7))
+    prop = jax.jit(ssga.propose, static_argnums=(1, 4))(state, config, LOW, HIGH, 6)
+    ask = jax.jit(ssga.ask, static_argnums=(1,))  # both compiled, as in a run
+    s = state
+    for i in range(6):
+        key_sel = jax.random.split(s.key, 4)[1]
+        _, partners, _ = ssga.select(key_sel, s.fitness, 1)
+        child, _, s = ask(s, config, LOW, HIGH)
+        np.testing.assert_array_equal(prop.children[i], child[0])
+        assert int(prop.partners[i]) == int(partners[0])
+        np.testing.assert_array_equal(
+            jax.random.key_data(prop.keys[i]), jax.random.key_data(s.key)
+        )
+        s = s.replace(generation=s.generation + 1)
+    assert int(prop.best) == int(ssga.argbest(state.fitness))
+    with pytest.raises(ValueError, match="k = 1"):
+        ssga.propose(state, ssga.SSGAConfig(10, n_children=2), LOW, HIGH, 4)
+
+
+def _leaves(state):
+    key = jax.random.key_data(state.key)
+    return [state.genes, state.fitness, state.terms, state.generation, key]
+
+
+def test_accept_is_a_generation_and_still_exact_checks_its_inputs():
+    config = ssga.SSGAConfig(n_generations=50)
+    state = make_state(n=8)
+    prop = ssga.propose(state, config, LOW, HIGH, 4)
+
+    def poor(genes):  # never the new best, so only the masks below decide
+        return jnp.full((genes.shape[0],), 1e9), sphere(genes)[1]
+
+    fit, terms = poor(prop.children)
+    none = jnp.zeros((8,), bool)
+    assert bool(ssga.still_exact(state, prop, 0, none))
+    after, slot = ssga.accept(state, prop, 0, fit[:1], terms[:1])
+    ref = ssga.generation(state, poor, config, LOW, HIGH)[0]
+    for a, b in zip(_leaves(after), _leaves(ref), strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert bool(ssga.still_exact(after, prop, 1, none))
+    hit = dataclasses.replace(prop, partners=prop.partners.at[1].set(slot))
+    assert not bool(ssga.still_exact(after, hit, 1, none.at[slot].set(True)))
+    moved = dataclasses.replace(prop, best=(prop.best + 1) % 8)
+    assert not bool(ssga.still_exact(after, moved, 1, none))

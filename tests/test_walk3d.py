@@ -172,3 +172,22 @@ def test_contact_extends_the_loaded_hip(walking_genes):
 
     d = soles_rel(0.5) - soles_rel(0.0)
     assert d[0] < -1e-4 and d[1] > 1e-4
+
+
+def test_one_fall_test_scores_walks(ec):
+    """walk3d.first_fall (humanoid.fallen on NumPy walks): a tilt, a drop and
+    a blown-up simulation each end a walk at their cycle; nothing is scored
+    after it."""
+    obs = np.zeros((4, 5, walk3d.N_OBS))
+    obs[..., 0] = 0.01 * np.arange(5) + 0.5
+    obs[..., 2], obs[..., 4] = 0.28, 1.0
+    obs[1, 2, 4] = np.cos(ec.fall_tilt) - 1e-3  # leans too far in cycle 3
+    obs[2, 3, 2] = ec.fall_height - 1e-3  # too low in cycle 4
+    obs[3, 1, 7] = np.nan  # blown up in cycle 2
+    obs[3, 3, 4] = 0.0  # a later tilt does not count
+    qpos0 = np.zeros((4, 7))
+    qpos0[:, 0] = 0.5
+    r = walk3d.first_fall(obs, qpos0, ec)
+    np.testing.assert_allclose(r["first_fall_s"], [0.05, 0.03, 0.04, 0.02])
+    assert r["fell"].tolist() == [False, True, True, True]
+    np.testing.assert_allclose(r["forward_m"], [0.04, 0.02, 0.03, 0.01])
