@@ -32,7 +32,7 @@ import sys
 from pathlib import Path
 
 import cpgevo
-from cpgevo import robot
+from cpgevo.model import robot
 
 root = Path(sys.argv[1]).resolve()
 for path in (Path(cpgevo.__file__), robot.DEFAULT_PATH):

@@ -1,4 +1,4 @@
-"""Speed of the 3-D evaluator (cpgevo.fitness3d) against ``mujoco.rollout``.
+"""Speed of the 3-D evaluator (cpgevo.body.fitness3d) against ``mujoco.rollout``.
 
 For batches of robots (default 1, 16, 64, 256) walking a real gait (the
 3-D fixture genome's servo targets, so with steps and foot impacts), on the
@@ -14,9 +14,9 @@ warm-up:
   ``mujoco.rollout`` over the batch, the fitness scored in JAX);
 * ``closed loop C``: the evaluator with sensory feedback
   (``physics.feedback``, an evolved roll gain): the closed loop of
-  ``cpgevo.walk3d``, one host call per control step (MuJoCo C stepped a
+  ``cpgevo.body.walk3d``, one host call per control step (MuJoCo C stepped a
   cycle at a time, its float64 state in and out of JAX as raw bits);
-* ``evaluator MJX``: the evaluator with ``impl = "jax"`` (MJX, float32),
+* ``evaluator MJX``: the evaluator with ``impl = "mjx"`` (MJX, float32),
   the GPU path, fewer repeats.
 
 Compile times are lower + compile of the jitted evaluator. Prints markdown.
@@ -41,7 +41,9 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from benchmarks.humanoid import _median_time as _median  # noqa: E402
-from cpgevo import fitness, fitness3d, oscillator, physics, walk3d  # noqa: E402
+from cpgevo.body import fitness3d, physics, walk3d  # noqa: E402
+from cpgevo.cpg import oscillator  # noqa: E402
+from cpgevo.planar import fitness  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 FIXTURE = ROOT / "tests" / "fixtures" / "walking_genome_3d.json"
@@ -70,8 +72,8 @@ def measure(batches=(1, 16, 64, 256), n_steps=100, repeats=3, mjx=True) -> dict:
         row["rollout"] = b * n_steps / t
         # The evaluator, C physics.
         g = jnp.asarray(np.tile(genes, (b, 1)))
-        for impl in ("c", "jax") if mjx else ("c",):
-            ph = physics.PhysicsConfig(kind="mjx", impl=impl, seconds=seconds, starts=1)
+        for impl in ("c", "mjx") if mjx else ("c",):
+            ph = physics.PhysicsConfig(kind="3d", impl=impl, seconds=seconds, starts=1)
             ev = fitness3d.evaluator(ph, 0)
             fn = jax.jit(lambda x, ev=ev: ev(x, params, fc_short, osc))
             t0 = time.perf_counter()
@@ -82,7 +84,7 @@ def measure(batches=(1, 16, 64, 256), n_steps=100, repeats=3, mjx=True) -> dict:
             t = _median(lambda c=compiled: c(g), reps)  # noqa: B023
             row[f"evaluator_{impl}"] = b * n_steps / t
         # The closed loop (feedback on, gain 1 as a gene).
-        ph = physics.PhysicsConfig(kind="mjx", impl="c", seconds=seconds, starts=1,
+        ph = physics.PhysicsConfig(kind="3d", impl="c", seconds=seconds, starts=1,
                                    feedback="roll:hip_roll:evolve")  # fmt: skip
         ev = fitness3d.evaluator(ph, 0)
         fn = jax.jit(lambda x, ev=ev: ev(x, params, fc_short, osc))
@@ -103,7 +105,7 @@ def markdown(result: dict) -> str:
     rows = result["rows"]
     mjx = "evaluator_jax" in rows[0]
     lines = [
-        "3-D evaluator (cpgevo.fitness3d), a walking gait (the 3-D fixture), "
+        "3-D evaluator (cpgevo.body.fitness3d), a walking gait (the 3-D fixture), "
         f"{rows[0]['steps']} control steps, {rows[0]['threads']} threads. Control "
         "steps/s; ratios against `mujoco.rollout` (physics only, controls given) "
         "at the same batch, measured in the same run.",

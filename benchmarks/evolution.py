@@ -33,7 +33,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cpgevo import config, evolution, fitness, genome, jaxcache
+from cpgevo import jaxcache
+from cpgevo.cpg import genome
+from cpgevo.evolve import config, evolution
+from cpgevo.planar import fitness
 
 
 def _median_time(fn, reps: int) -> float:

@@ -1,9 +1,9 @@
-"""Speed and accuracy of the 3-D environment (cpgevo.humanoid) against MuJoCo C.
+"""Speed and accuracy of the 3-D environment (cpgevo.body.humanoid) against MuJoCo C.
 
 Measures, for batches of robots (default 1, 16, 64), on the same model with
 the same physics options:
 
-* ``mjx env``: :func:`cpgevo.humanoid.make_rollout` — oscillator, gait, MJX
+* ``mjx env``: :func:`cpgevo.body.humanoid.make_rollout` — oscillator, gait, MJX
   physics, fall test and reset, metrics reduced in the scan;
 * ``mjx physics``: the MJX substeps alone, controls given;
 * ``C rollout``: ``mujoco.rollout`` (C, float64; ``walk3d.CPhysics.rollout``,
@@ -36,7 +36,7 @@ jaxcache.setup()
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from cpgevo import humanoid, walk3d  # noqa: E402
+from cpgevo.body import humanoid, walk3d  # noqa: E402
 
 
 def squat_and_swing(env: humanoid.HumanoidEnv, n: int) -> np.ndarray:
@@ -155,7 +155,7 @@ def accuracy(n_steps: int = 300) -> dict:
 
 def to_markdown(rows: list[dict], acc: dict | None, config) -> str:
     lines = [
-        f"Humanoid (cpgevo.humanoid), timestep {config.timestep} s x "
+        f"Humanoid (cpgevo.body.humanoid), timestep {config.timestep} s x "
         f"{rows[0]['substeps']} substeps per 0.01 s control step, solver "
         f"{config.solver.upper()} {config.iterations} it / {config.ls_iterations} "
         f"ls it, sparse, feet-only contacts; {rows[0]['nthread']} CPU threads. "

@@ -5,8 +5,8 @@ substeps) -> joint targets (Eqs. 4-6, under a joint reading, with the hips
 opened so the feet never cross) -> planar kinematic walker -> the cart-table
 ZMP of a low-passed CoM -> fitness terms (Eqs. 8-12 and the ZMP term) and
 Eq. (13), written again from the equations and the documented behaviour of
-``cpgevo.oscillator``, ``cpgevo.gait``, ``cpgevo.walker2d`` and
-``cpgevo.fitness`` (their module docstrings), without calling any of their
+``cpgevo.cpg.oscillator``, ``cpgevo.cpg.gait``, ``cpgevo.planar.walker2d`` and
+``cpgevo.planar.fitness`` (their module docstrings), without calling any of their
 functions: it is an independent check of them. Only data is shared:
 ``genome.TABLE_I`` and the robot's numbers (``walker2d.geometry()`` arrays),
 and the settings objects (``FitnessConfig``, ``FitnessParams``,
@@ -39,20 +39,21 @@ from __future__ import annotations
 
 import numpy as np
 
-from cpgevo import fitness as jfitness
-from cpgevo import genome, oscillator, walker2d
+from cpgevo.cpg import genome, oscillator
+from cpgevo.planar import fitness as jfitness
+from cpgevo.planar import walker2d
 
 WORST_FITNESS = 1.0e6
 CONTROL_PERIOD_S = 0.01
 N_NEURONS = 12
-# Initial inner states (cpgevo.oscillator): neurons 1, 3, 9 (left flexors) and
+# Initial inner states (cpgevo.cpg.oscillator): neurons 1, 3, 9 (left flexors) and
 # 6, 8, 12 (right extensors) start at 0.1, every other state at 0.
 X0_EXCITED = (0, 2, 8, 5, 7, 11)
 SIGNS = np.array([1.0, 1.0, -1.0, 1.0, 1.0, 1.0])  # Eq. (13): -w3 h; + w6 ZMP
 N_TERMS = len(SIGNS)
 GRAVITY = 9.81
 HIP_ROLL_MAX = np.pi / 4
-# Joint readings (cpgevo.gait's docstring), 0-based neurons: for hip pitch and
+# Joint readings (cpgevo.cpg.gait's docstring), 0-based neurons: for hip pitch and
 # for hip roll, the first neuron of the (flexor, extensor) pair of the left and
 # of the right leg; then which gain gene (0 = G51, 1 = G52) scales pitch, roll.
 READINGS = {
@@ -305,11 +306,12 @@ def evaluate(genes, config=None, params=None, osc=None, robot=None,
 
     Args:
       genes: ``[N, 53]``.
-      config, params, osc: ``cpgevo.fitness.FitnessConfig``,
-        ``FitnessParams``, ``cpgevo.oscillator.OscillatorParams`` (defaults
+      config, params, osc: ``cpgevo.planar.fitness.FitnessConfig``,
+        ``FitnessParams``, ``cpgevo.cpg.oscillator.OscillatorParams`` (defaults
         as in ``fitness.evaluate_population``); only their numbers (and the
         reading's name) are read.
-      robot: a ``cpgevo.robot.Robot`` (default ``cpgevo/assets/humanoid.xml``).
+      robot: a ``cpgevo.model.robot.Robot`` (default: the package's
+        ``cpgevo/model/assets/humanoid.xml``).
       dtype: float dtype of the computation.
       diagnostics: a dict, or None; if a dict, it gets ``[N]`` arrays:
         ``"switch_margin"``, the smallest ``|z|`` of a descending swing foot

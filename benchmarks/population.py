@@ -37,7 +37,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from benchmarks import numpy_twin
-from cpgevo import fitness, gait, genome, oscillator, walker2d
+from cpgevo.cpg import gait, genome, oscillator
+from cpgevo.planar import fitness, walker2d
 
 SIZES = (64, 512, 5000)
 TOL = 1e-4
@@ -102,7 +103,7 @@ def _stage_fn(stage: str, config, params, osc):
     def one(genes):
         W, mu = genome.decode(genes)
         c0 = walker2d.walk_start(geom, walk, mu)
-        a0 = fitness._acc_init()
+        a0 = fitness.init_sums()
 
         def body(carry, t):
             s, w, f, a, sink = carry

@@ -6,7 +6,7 @@ step; an evaluation of N genomes over T steps is N * T genome-steps):
 - against N (64 .. 20 000 genomes), one device, jitted ``fitness.evaluate``;
 - against the device count (1, 2, 4 forced CPU devices,
   ``XLA_FLAGS=--xla_force_host_platform_device_count=4``, in a subprocess),
-  ``cpgevo.sharding.evaluate_sharded`` at a fixed N;
+  ``cpgevo.evolve.sharding.evaluate_sharded`` at a fixed N;
 - the FLOPs of one genome-step, counted by hand from the code and by XLA
   (``jit(...).lower(...).compile().cost_analysis()`` of each stage: XLA counts
   a loop body once, so the stages are compiled apart and the oscillator's
@@ -36,7 +36,8 @@ jaxcache.setup()
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from cpgevo import fitness, gait, genome, oscillator, walker2d  # noqa: E402
+from cpgevo.cpg import gait, genome, oscillator  # noqa: E402
+from cpgevo.planar import fitness, walker2d  # noqa: E402
 
 SIZES = (64, 256, 1024, 4096, 20000)
 DEVICES = (1, 2, 4)
@@ -104,7 +105,7 @@ def flops_by_xla(n: int = 256, osc=None, config=None) -> dict[str, dict]:
         return walker2d.zmp_step(geom, walk, f, o)[2]
 
     zmp_out = jax.vmap(zmp_distance)(f0, obs)
-    acc0 = jax.vmap(lambda _: fitness._acc_init())(jnp.arange(n))
+    acc0 = jax.vmap(lambda _: fitness.init_sums())(jnp.arange(n))
     stages = {
         "oscillator substep": _cost(
             jax.vmap(lambda W, s: oscillator.integrate_step(W, osc, s)), W, s0
@@ -195,7 +196,7 @@ def throughput_vs_n(sizes=SIZES, reps: int = 3, config=WALK) -> list[dict]:
 
 def _devices_child(n: int, reps: int) -> None:
     """In the subprocess (4 forced devices): rate at 1, 2, 4 devices."""
-    from cpgevo import sharding
+    from cpgevo.evolve import sharding
 
     params, osc, config = fitness.default_params(), oscillator.default_params(), WALK
     steps = config.warmup_steps + config.n_steps
@@ -347,7 +348,7 @@ def markdown(result: dict, plot_name: str | None = None) -> str:
     out += [
         "",
         "Against the device count (forced CPU devices sharing this machine's "
-        f"{cpu['cores']} cores; `cpgevo.sharding.evaluate_sharded`):",
+        f"{cpu['cores']} cores; `cpgevo.evolve.sharding.evaluate_sharded`):",
         "",
         "| devices | N | genome-steps/s | vs 1 device | terms = 1 device's "
         "| fitness = 1 device's |",

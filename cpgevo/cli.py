@@ -14,7 +14,7 @@ import os
 import sys
 from pathlib import Path
 
-from cpgevo.errors import ConfigError, CpgevoError, InputFileError, MissingPathError
+from cpgevo.errors import ConfigError, CpgevoError
 
 EXIT_USER_ERROR = 2
 
@@ -27,8 +27,8 @@ def setup_jax() -> None:
 
 
 def load_genes_file(path: str):
-    """``cpgevo.genome.load_genes``, imported only when a command needs it."""
-    from cpgevo.genome import load_genes
+    """``cpgevo.cpg.genome.load_genes``, imported only when a command needs it."""
+    from cpgevo.cpg.genome import load_genes
 
     return load_genes(path)
 
@@ -64,35 +64,19 @@ def _add_simulate(sub):
 def _cmd_simulate(args):
     import numpy as np
 
-    from cpgevo import gait, genome, oscillator
+    from cpgevo.cpg import controller, genome, oscillator
     from cpgevo.plots.gait import plot_oscillator
 
-    if not (args.seconds > 0 and np.isfinite(args.seconds)):
-        raise ConfigError(f"--seconds must be positive, got {args.seconds}")
     genes = load_genes_file(args.genes) if args.genes else genome.paper_genome()
-    W, mu = genome.decode(genes)
-    params = oscillator.default_params()
-    n_steps = max(int(round(args.seconds / oscillator.CONTROL_PERIOD_S)), 2)
-    y, _ = oscillator.simulate(W, params, n_steps)
-    y = np.asarray(y)
-    theta = np.asarray(gait.oscillator_angles(y, mu, args.reading))
-    dt = oscillator.CONTROL_PERIOD_S
-    period = oscillator.measure_period(theta[:, 0], dt)
-    lags = {
-        name: oscillator.phase_lag(theta[:, a], theta[:, b], dt)
-        for name, a, b in (("hip pitch", 0, 2), ("hip roll", 1, 3), ("knee", 4, 5))
-    }
-    out = plot_oscillator(y, theta, dt, args.out)
-    source = args.genes or "paper Table IV"
-    print(f"network: {source}")
-    units = params.time_per_control_step
-    if not np.isfinite(period):  # a hostile or silent network: say so, no "nan"
+    r = controller.rhythm(genes, args.seconds, args.reading)
+    out = plot_oscillator(r.y, r.theta, r.dt, args.out)
+    print(f"network: {args.genes or 'paper Table IV'}")
+    if not np.isfinite(r.period):  # a hostile or silent network: say so, no "nan"
         print(f"period: none (no steady oscillation in {args.seconds:g} s)")
-        lags = {}
     else:
-        time_units = period / dt * units
-        print(f"period: {period:.3f} s ({time_units:.2f} oscillator time units)")
-    for name, lag in lags.items():
+        units = r.period / r.dt * oscillator.default_params().time_per_control_step
+        print(f"period: {r.period:.3f} s ({units:.2f} oscillator time units)")
+    for name, lag in r.lags.items():
         print(f"left/right phase lag, {name}: {lag:.3f} of a period")
     print(f"plot: {out}")
     return 0
@@ -110,7 +94,9 @@ def _add_render(sub):
         "MuJoCo's offscreen renderer (OSMesa: apt-get install libosmesa6).",
     )
     p.add_argument("rollout", help="an .npz file with 'qpos' and 'dt'")
-    p.add_argument("--model", help="MJCF file (default cpgevo/assets/humanoid.xml)")
+    p.add_argument(
+        "--model", help="MJCF file (default cpgevo/model/assets/humanoid.xml)"
+    )
     p.add_argument("--robot", type=int, default=0, help="robot index (default 0)")
     p.add_argument("--out", help="video path (default: beside the rollout, .mp4)")
     p.add_argument("--fps", type=int, default=30, help="frames per second (30)")
@@ -119,30 +105,15 @@ def _add_render(sub):
 
 
 def _cmd_render(args):
-    import numpy as np
+    from cpgevo.body import render
+    from cpgevo.model import robot
 
-    from cpgevo import render, robot
-
-    path = Path(args.rollout)
-    if not path.is_file():
-        raise MissingPathError(f"rollout file not found: {path}")
-    try:
-        with np.load(path) as data:
-            qpos, dt = np.asarray(data["qpos"]), float(data["dt"])
-    except (OSError, ValueError, KeyError) as err:
-        raise InputFileError(
-            f"{path}: not a rollout .npz with qpos and dt ({err})"
-        ) from None
-    if qpos.ndim == 3:
-        if not 0 <= args.robot < qpos.shape[0]:
-            raise ConfigError(
-                f"--robot must be in [0, {qpos.shape[0]}), got {args.robot}"
-            )
-        qpos = qpos[args.robot]
+    qpos, dt = render.load_rollout(args.rollout, args.robot)
     for name in ("fps", "width", "height"):
         if getattr(args, name) <= 0:
             raise ConfigError(f"--{name} must be positive")
     model = args.model or robot.DEFAULT_PATH
+    path = Path(args.rollout)
     out = Path(args.out) if args.out else path.with_suffix(".mp4")
     written = render.render_rollout(
         model, qpos, out, dt=dt, fps=args.fps, width=args.width, height=args.height
@@ -162,7 +133,7 @@ class _ConfigHelp(argparse.Action):
         super().__init__(option_strings, dest, nargs=0, help="show this help and exit")
 
     def __call__(self, parser, namespace, values, option_string=None):
-        from cpgevo import config
+        from cpgevo.evolve import config
 
         parser.epilog = (parser.epilog or "") + "\n\n" + config.reference()
         parser.print_help()
@@ -225,7 +196,7 @@ def _join(args) -> None:
     """``jax.distributed.initialize`` when asked, before any JAX computation."""
     given = (args.coordinator, args.num_processes, args.process_id)
     if args.distributed or any(x is not None for x in given):
-        from cpgevo import multihost
+        from cpgevo.evolve import multihost
 
         multihost.initialize(args.coordinator, args.num_processes, args.process_id)
 
@@ -237,8 +208,8 @@ def _add_evolve(sub):
         help="evolve the interconnection structure (the SSGA of Section III)",
         description="Run the steady-state GA of Eq. (14) on the 2-D walker's fitness "
         "(Eqs. 8-13), or with --physics 3d on the 3-D humanoid's (beyond the paper: "
-        "cpgevo.fitness3d). Settings come from the preset, then --config, then the "
-        "flags. "
+        "cpgevo.body.fitness3d). Settings come from the preset, then --config, "
+        "then the flags. "
         "Exit codes: 0 finished, 2 user error, 130 / 143 stopped by SIGINT / "
         "SIGTERM after a checkpoint (continue with `cpgevo resume DIR`).",
         epilog="examples:\n  cpgevo evolve --preset quick --out runs/q\n"
@@ -305,7 +276,7 @@ def _add_physics(p):
 
 
 def _evolve_config(args):
-    from cpgevo import config
+    from cpgevo.evolve import config
 
     if args.config:
         cfg = config.load(args.config, preset_name=args.preset)
@@ -326,7 +297,7 @@ def _evolve_config(args):
 
 
 def _cmd_evolve(args):
-    from cpgevo import artifacts, config, evolution, multihost
+    from cpgevo.evolve import artifacts, config, evolution, multihost
 
     cfg = _evolve_config(args)
     if args.print_config:
@@ -378,7 +349,7 @@ def _add_resume(sub):
 
 
 def _cmd_resume(args):
-    from cpgevo import artifacts, config, evolution, multihost
+    from cpgevo.evolve import artifacts, config, evolution, multihost
 
     cfg = config.load(args.config) if args.config else None
     result = evolution.resume(
@@ -419,7 +390,7 @@ def _add_sweep(sub):
 
 
 def _cmd_sweep(args):
-    from cpgevo import artifacts, config, evolution, multihost
+    from cpgevo.evolve import artifacts, config, evolution, multihost
 
     sweep = config.sweep_with_overrides(
         config.load_sweep(args.config),
@@ -446,7 +417,7 @@ def _add_show(sub):
 
 
 def _cmd_show(args):
-    from cpgevo import artifacts
+    from cpgevo.evolve import artifacts
 
     print(artifacts.describe(args.dir))
     return 0
@@ -478,7 +449,7 @@ def _add_walk(sub):
 
 
 def _add_reading(p):
-    from cpgevo import gait
+    from cpgevo.cpg import gait
 
     p.add_argument(
         "--reading",
@@ -492,50 +463,33 @@ def _add_reading(p):
 def _cmd_walk(args):
     from pathlib import Path
 
-    import numpy as np
-
-    from cpgevo import fitness, gait, genome, oscillator, walker2d
+    from cpgevo.cpg import genome
+    from cpgevo.planar import fitness
     from cpgevo.plots.gait import plot_fig6, plot_oscillator
 
     genes = load_genes_file(args.genes) if args.genes else genome.paper_genome()
-    config = fitness.FitnessConfig(reading=args.reading)
-    result = fitness.evaluate_population(genes[None], config)
-    total = config.warmup_steps + config.n_steps
-    trace = walker2d.simulate_walk(genes, total, settings=config.walk)
+    rep = fitness.walk_report(genes, args.reading)
     out = Path(args.out)
     name = args.genes or "paper Table IV"
-    fig6 = plot_fig6(trace, out / "fig6_walk.png", title=f"walking pattern: {name}")
-    _, mu = genome.decode(genes)
-    y = np.asarray(trace.y)
-    theta = np.asarray(gait.oscillator_angles(y, mu, args.reading))
-    osc_png = plot_oscillator(
-        y, theta, oscillator.CONTROL_PERIOD_S, out / "oscillator.png"
-    )
-    obs = trace.obs
-    scored = slice(config.warmup_steps, None)
-    distance = float(obs.trunk[-1, 0] - obs.trunk[config.warmup_steps - 1, 0])
-    seconds = config.n_steps * oscillator.CONTROL_PERIOD_S
+    fig6 = plot_fig6(rep.trace, out / "fig6_walk.png", title=f"walking pattern: {name}")
+    osc_png = plot_oscillator(rep.y, rep.theta, rep.dt, out / "oscillator.png")
     print(f"genome: {name} (joint reading {args.reading})")
-    f = float(result.fitness[0])
-    if f >= fitness.WORST_FITNESS:
-        print(f"fitness: {f:g} (invalid walk: non-finite)")
+    if not rep.valid:
+        print(f"fitness: {rep.fitness:g} (invalid walk: non-finite)")
     else:
-        print(f"fitness (Eq. 13, paper weights, lower is better): {f:.5f}")
-        stable = fitness.default_params(weights=fitness.STABLE_WEIGHTS)
-        terms = result.terms[0]
-        f_stable = float(fitness.combine(terms, stable.weights))
-        print(f"stable fitness (+ ZMP term, quick/fast presets): {f_stable:.5f}")
-    for term, value in zip(
-        fitness.TERM_NAMES, np.asarray(result.terms[0]), strict=True
-    ):
+        print(f"fitness (Eq. 13, paper weights, lower is better): {rep.fitness:.5f}")
+        print(
+            "stable fitness (+ ZMP term, quick/fast presets): "
+            f"{rep.stable_fitness:.5f}"
+        )
+    for term, value in rep.terms.items():
         print(f"  {term:<18} {value:.5f}")
-    steps = int(np.asarray(obs.switched)[scored].sum())
-    if not np.isfinite(distance):
+    if rep.distance is None:
         print("walked: no distance (the walk became non-finite)")
     else:
         print(
-            f"walked {distance:+.3f} m in {seconds:.1f} s "
-            f"({distance / seconds:+.3f} m/s), {steps} steps"
+            f"walked {rep.distance:+.3f} m in {rep.seconds:.1f} s "
+            f"({rep.distance / rep.seconds:+.3f} m/s), {rep.steps} steps"
         )
     print(f"figures: {fig6}, {osc_png}")
     return 0
@@ -551,7 +505,7 @@ def _add_balance(sub):
         description="Section V.B: the evolved gait on the MJX humanoid, the "
         "arm-balance network learning online (Eqs. 15-20) and a frozen "
         "baseline; falls, time of the last fall, steady tilt, distance, "
-        "Figs. 10 and 11 and a video (cpgevo/balance_run.py).",
+        "Figs. 10 and 11 and a video (cpgevo/analysis/balance_run.py).",
     )
     src = p.add_mutually_exclusive_group()
     src.add_argument(
@@ -575,7 +529,7 @@ def _add_balance(sub):
         "SIGNAL:JOINT:GAIN,... with signals roll, roll_rate (into hip_roll), "
         "pitch, pitch_rate, contact (foot contact, into hip_pitch) and gains "
         ">= 0, e.g. roll:hip_roll:0.5,pitch_rate:hip_pitch:0.1; the signs are "
-        "the corrective ones (cpgevo/feedback.py) (default: none, the paper; "
+        "the corrective ones (cpgevo/body/feedback.py) (default: none, the paper; "
         "for a best.json with evolved feedback, its own)",
     )
     p.add_argument(
@@ -604,7 +558,8 @@ def _cmd_balance(args):
         raise ConfigError(f"--robots must be >= 1, got {args.robots}")
     if args.genes:
         load_genes_file(args.genes)  # the same checks as walk, before MJX loads
-    from cpgevo import balance, balance_run, feedback, humanoid
+    from cpgevo.analysis import balance, balance_run
+    from cpgevo.body import feedback, humanoid
 
     fb = feedback.parse(args.feedback)
     outputs = tuple(o.strip() for o in args.learner_outputs.split(",") if o.strip())
@@ -676,7 +631,7 @@ def _add_connections(sub):
         "--screen-3d",
         action="store_true",
         help="also the 3-D time to first fall of the full and pruned networks "
-        "(cpgevo.screen)",
+        "(cpgevo.analysis.screen)",
     )
     p.add_argument(
         "--screen-seconds",
@@ -702,7 +657,7 @@ def _cmd_connections(args):
         raise ConfigError(
             f"--screen-seconds must be positive, got {args.screen_seconds}"
         )
-    from cpgevo import connections_run
+    from cpgevo.analysis import connections_run
 
     sources = connections_run.collect_sources(
         args.dirs, args.genes or [], args.paper, args.top_k
@@ -732,7 +687,7 @@ def _add_screen(sub):
         "arms at 0, in MJX and in MuJoCo C; prints and writes screening.md and "
         "screening.json: 2-D fitness and terms, time to the first fall, falls, "
         "forward distance, and the Spearman rank correlation of the 2-D "
-        "fitness with the time to the first fall (cpgevo/screen.py).",
+        "fitness with the time to the first fall (cpgevo/analysis/screen.py).",
     )
     p.add_argument("--run", nargs="*", default=[], help="run or sweep folders")
     p.add_argument("--genes", nargs="*", default=[], help="genes files (JSON)")
@@ -761,7 +716,8 @@ def _add_screen(sub):
 
 
 def _cmd_screen(args):
-    from cpgevo import fitness, screen
+    from cpgevo.analysis import screen
+    from cpgevo.planar import fitness
 
     if args.top_k < 0:
         raise ConfigError(f"--top-k must be >= 0, got {args.top_k}")
@@ -789,6 +745,73 @@ def _cmd_screen(args):
 
 # --- registration and main ----------------------------------------------------
 
+# --- check: a 3-D gait against disturbances it never saw (issue 21) ----------
+
+
+def _add_check(sub):
+    p = sub.add_parser(
+        "check",
+        help="a 3-D run's best against pushes, model errors and slopes (MuJoCo C)",
+        description="Walk a 3-D run's best (with its evolved feedback) in MuJoCo "
+        "C from unseen perturbed starts, against side, front and back pushes, "
+        "model variations (mass, friction, servo stiffness, latency) and "
+        "slopes, and straight from standing (speed, drift, heading); the "
+        "check's own random streams (--seed), so two runs' checks compare. "
+        "Writes check.json, check.md and check.png in RUN_DIR "
+        "(cpgevo/body/check.py).",
+    )
+    p.add_argument("dir", metavar="RUN_DIR", help="a finished 3-D run folder")
+    p.add_argument(
+        "--seconds", type=float, default=20.0, help="length of each walk (20)"
+    )
+    p.add_argument(
+        "--starts", type=int, default=32, help="walks per group (32; pushes: 8 a phase)"
+    )
+    p.add_argument("--seed", type=int, default=0, help="the check's seed (0)")
+    p.add_argument(
+        "--quick", action="store_true", help="a smaller set of disturbances (tests)"
+    )
+
+
+def _cmd_check(args):
+    import math
+
+    from cpgevo.body import feedback
+    from cpgevo.errors import InputFileError, MissingPathError
+    from cpgevo.evolve import runfolder
+
+    if not (math.isfinite(args.seconds) and args.seconds >= 0.1):
+        raise ConfigError(f"--seconds must be at least 0.1, got {args.seconds}")
+    if args.starts < 1:
+        raise ConfigError(f"--starts must be >= 1, got {args.starts}")
+    run_dir = Path(args.dir)
+    record, cfg = runfolder.read_config(run_dir)
+    if record["kind"] == "sweep":
+        raise ConfigError(f"{run_dir} is a sweep: check one of its runs/<name>")
+    if not cfg.physics.three_d:
+        raise ConfigError(
+            f"{run_dir} is a planar run: cpgevo check walks 3-D runs "
+            '([physics] kind = "3d")'
+        )
+    best = runfolder.best_file(run_dir)
+    if best is None:
+        raise MissingPathError(f"{run_dir} has no best.json (not finished)")
+    data = runfolder.read_json(best)
+    genes = data.get("genes") if isinstance(data, dict) else None
+    if not isinstance(genes, list):
+        raise InputFileError(f"{best} has no genes")
+    gait_genes, fb = feedback.split(genes, cfg.physics.feedback_config)
+    from cpgevo.body import check
+
+    c = check.run_check(gait_genes, cfg.fitness, fb=fb, seconds=args.seconds,
+                        starts=args.starts, seed=args.seed, quick=args.quick,
+                        log=_log)  # fmt: skip
+    paths = check.write(run_dir, c)
+    print(check.summary(c))
+    print(f"check: {c['wall_s']:.0f} s; " + ", ".join(str(p) for p in paths))
+    return 0
+
+
 _COMMANDS = {
     "simulate": (_add_simulate, _cmd_simulate),
     "walk": (_add_walk, _cmd_walk),
@@ -800,6 +823,7 @@ _COMMANDS = {
     "show": (_add_show, _cmd_show),
     "connections": (_add_connections, _cmd_connections),
     "screen": (_add_screen, _cmd_screen),
+    "check": (_add_check, _cmd_check),
 }
 
 

@@ -1,11 +1,11 @@
 """Section V.B: the evolved gait in 3-D, with and without the arm learner.
 
-Flags and printing around :func:`cpgevo.balance_run.run_balance` (the same
+Flags and printing around :func:`cpgevo.analysis.balance_run.run_balance` (the same
 experiment as ``cpgevo balance``): the MJX humanoid walks with the oscillator's
 legs while the arm-balance network of Eqs. (15)-(20) learns online, beside a
 frozen baseline. What it measures and writes into ``--out`` (summary.json,
 Figs. 10 and 11, rollout.npz, video.mp4) is described in
-``cpgevo/balance_run.py`` and docs/balance.md.
+``cpgevo/analysis/balance_run.py`` and docs/balance.md.
 
     python experiments/balance_3d.py --out runs/balance --seconds 60 --robots 2
 """
@@ -16,7 +16,7 @@ import argparse
 import sys
 
 from cpgevo import jaxcache
-from cpgevo.balance_run import format_summary, run_balance
+from cpgevo.analysis.balance_run import format_summary, run_balance
 
 
 def main(argv=None) -> int:

@@ -1,6 +1,6 @@
 """The paper's Section V.B beside the balance settings beyond it.
 
-Flags and printing around :mod:`cpgevo.balance_compare`: three gaits (Table IV
+Flags and printing around :mod:`cpgevo.analysis.balance_compare`: three gaits (Table IV
 under the default reading, the paper preset's best, a quick run's best), each
 walked by ``--robots`` robots for ``--seconds`` with perturbed starts, in five
 settings (frozen, the paper's arm learner, a learner reaching arms + ankles +
@@ -19,8 +19,10 @@ import sys
 import time
 from pathlib import Path
 
-from cpgevo import balance_compare as bc
-from cpgevo import feedback, genome, jaxcache
+from cpgevo import jaxcache
+from cpgevo.analysis import balance_compare as bc
+from cpgevo.body import feedback
+from cpgevo.cpg import genome
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_FEEDBACK = "roll:hip_roll:1"  # chosen from the sweep in docs/balance.md

@@ -16,7 +16,8 @@ import argparse
 import os
 from pathlib import Path
 
-from cpgevo import artifacts, config, evolution, jaxcache, runfolder
+from cpgevo import jaxcache
+from cpgevo.evolve import artifacts, config, evolution, runfolder
 
 HERE = Path(__file__).resolve().parent
 CONFIG = HERE / "evolve_structure.toml"

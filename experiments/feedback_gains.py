@@ -1,7 +1,7 @@
 """Can feedback alone make a fixed gait walk in 3-D? (beyond the paper)
 
 Random gains for the evolved terms of a feedback spec, the gait's 53 genes
-held fixed: each draw is scored by the 3-D evaluator (``cpgevo.fitness3d``,
+held fixed: each draw is scored by the 3-D evaluator (``cpgevo.body.fitness3d``,
 closed loop in MuJoCo C, the quick3d preset's 8 starts x 8 s), the best
 printed. Draw 0 is every gain at 0 (the gait alone).
 
@@ -16,7 +16,9 @@ import time
 
 import numpy as np
 
-from cpgevo import fitness3d, genome, jaxcache, physics
+from cpgevo import jaxcache
+from cpgevo.body import fitness3d, physics
+from cpgevo.cpg import genome
 
 SPEC = "roll:hip_roll:evolve,pitch:hip_pitch:evolve,contact:hip_pitch:evolve"
 
@@ -33,7 +35,7 @@ def main(argv=None) -> int:
     p.add_argument("--batch", type=int, default=16)
     args = p.parse_args(argv)
     gait = genome.load_genes(args.genes)
-    ph = physics.PhysicsConfig(kind="mjx", impl="c", seconds=args.seconds,
+    ph = physics.PhysicsConfig(kind="3d", impl="c", seconds=args.seconds,
                                starts=args.starts, feedback=args.spec)  # fmt: skip
     e = ph.n_feedback_genes
     if e == 0:

@@ -26,17 +26,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cpgevo import (
-    fitness,
-    gait,
-    genome,
-    humanoid,
-    jaxcache,
-    oscillator,
-    walk3d,
-    walker2d,
-)
-from cpgevo.robot import foot_geometry, load_robot
+from cpgevo import jaxcache
+from cpgevo.body import humanoid, walk3d
+from cpgevo.cpg import gait, genome, oscillator
+from cpgevo.model.robot import foot_geometry, load_robot
+from cpgevo.planar import fitness, walker2d
 
 
 def neuron_outputs(genes, n_steps: int):

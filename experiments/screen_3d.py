@@ -1,17 +1,17 @@
 """Which of our gaits can walk in 3-D? Screening, then a short 3-D evolution.
 
-A thin command line around ``cpgevo.screen`` and the driver
-(``cpgevo.evolution.evolve``): arguments, printing and the order of the steps.
+A thin command line around ``cpgevo.analysis.screen`` and the driver
+(``cpgevo.evolve.evolution.evolve``): arguments, printing and the order of the steps.
 
 **Not the paper's pipeline.** The paper evolves the gait on the planar walker
 only (Sections III-IV); this script asks how our 2-D-evolved genomes do on the
 humanoid, and then (step 2, an *extra*, labelled as such everywhere it is
-reported) evolves them further with the 3-D fitness (``cpgevo.fitness3d``).
+reported) evolves them further with the 3-D fitness (``cpgevo.body.fitness3d``).
 
-1. ``cpgevo.screen.screen`` (``cpgevo screen``): candidate genomes (the
+1. ``cpgevo.analysis.screen.screen`` (``cpgevo screen``): candidate genomes (the
    ``best.json`` of run folders, the top-K of their checkpointed final
    populations, genes files, the paper's Table IV) walk for ``seconds`` with
-   the arms held at 0, in MuJoCo C and/or MJX (``cpgevo.walk3d``). Writes
+   the arms held at 0, in MuJoCo C and/or MJX (``cpgevo.body.walk3d``). Writes
    ``screening.json`` / ``screening.md`` under ``--out``.
 2. the driver with a 3-D ``[physics]`` config (the ``quick3d`` preset, or
    ``--config`` a TOML such as ``experiments/evolve_3d.toml``), its
@@ -33,8 +33,12 @@ import sys
 import time
 from pathlib import Path
 
-from cpgevo import config, evolution, genome, jaxcache, screen, walk3d
+from cpgevo import jaxcache
+from cpgevo.analysis import screen
+from cpgevo.body import walk3d
+from cpgevo.cpg import genome
 from cpgevo.errors import ConfigError
+from cpgevo.evolve import config, evolution
 
 
 def main(argv=None, progress: bool = True) -> int:

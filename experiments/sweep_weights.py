@@ -14,7 +14,8 @@ import argparse
 import os
 from pathlib import Path
 
-from cpgevo import config, evolution, jaxcache, runfolder
+from cpgevo import jaxcache
+from cpgevo.evolve import config, evolution, runfolder
 
 HERE = Path(__file__).resolve().parent
 CONFIG = HERE / "sweep_weights.toml"

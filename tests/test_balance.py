@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cpgevo import balance
+from cpgevo.analysis import balance
 from cpgevo.errors import ConfigError
 
 jax.config.update("jax_numpy_rank_promotion", "raise")
@@ -205,7 +205,7 @@ def test_config_errors(changes):
 
 
 def _experiment():
-    from cpgevo import balance_run
+    from cpgevo.analysis import balance_run
 
     return balance_run
 
@@ -250,7 +250,7 @@ def test_experiment_analysis_on_a_synthetic_gait():
 
 @pytest.mark.slow
 def test_balance_experiment_tiny(tmp_path):
-    """cpgevo.balance_run end to end with a tiny budget (MJX compile)."""
+    """cpgevo.analysis.balance_run end to end with a tiny budget (MJX compile)."""
     import json
     from pathlib import Path
 
@@ -290,7 +290,7 @@ def test_cli_balance_tiny(tmp_path, capsys):
 
 
 def test_outputs_move_tilt_their_own_way_on_the_robot_model():
-    """d tilt_k / d O_k > 0 on cpgevo/assets/humanoid.xml (MuJoCo C, standing robot).
+    """d tilt_k / d O_k > 0 on the package's robot (MuJoCo C, standing).
 
     The sign the learning rule relies on (module docstring): a positive pitch
     output (arms forward) leans the robot forward, a positive roll output
@@ -298,8 +298,8 @@ def test_outputs_move_tilt_their_own_way_on_the_robot_model():
     """
     import mujoco
 
-    from cpgevo.humanoid import HumanoidEnv, default_config, quat_to_tilt
-    from cpgevo.robot import load_robot
+    from cpgevo.body.humanoid import HumanoidEnv, default_config, quat_to_tilt
+    from cpgevo.model.robot import load_robot
 
     robot = load_robot()
     model = HumanoidEnv.make_mj_model(default_config(), robot)

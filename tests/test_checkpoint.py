@@ -8,8 +8,8 @@ import sys
 import numpy as np
 import pytest
 
-from cpgevo import checkpoint
 from cpgevo.errors import CheckpointError, RunLockedError
+from cpgevo.evolve import checkpoint
 
 
 def tree(value=1.0):
@@ -143,7 +143,7 @@ def test_lock_excludes_second_writer(tmp_path):
 
 def test_lock_of_killed_process_is_not_stuck(tmp_path):
     code = (
-        "import sys, os, signal; from cpgevo.checkpoint import RunLock;"
+        "import sys, os, signal; from cpgevo.evolve.checkpoint import RunLock;"
         f"RunLock({str(tmp_path)!r}).acquire(); print('locked', flush=True);"
         "os.kill(os.getpid(), signal.SIGKILL)"
     )

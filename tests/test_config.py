@@ -4,8 +4,11 @@ import tomllib
 
 import pytest
 
-from cpgevo import cli, config, fitness, robot
+from cpgevo import cli
 from cpgevo.errors import ConfigError, InputFileError, MissingPathError
+from cpgevo.evolve import config
+from cpgevo.model import robot
+from cpgevo.planar import fitness
 
 
 def test_presets():

@@ -1,4 +1,4 @@
-"""Connection analysis (cpgevo.connections, cpgevo connections): ablation,
+"""Connection analysis (cpgevo.analysis.connections, cpgevo connections): ablation,
 pruning, structure across genomes, run folders and the command's bad inputs.
 
 Walks are short (a small FitnessConfig); every compiled batch shape is built
@@ -10,8 +10,12 @@ import json
 import numpy as np
 import pytest
 
-from cpgevo import cli, config, connections, connections_run, evolution, fitness, genome
+from cpgevo import cli
+from cpgevo.analysis import connections, connections_run
+from cpgevo.cpg import genome
 from cpgevo.errors import ConfigError
+from cpgevo.evolve import config, evolution
+from cpgevo.planar import fitness
 
 SMALL = fitness.FitnessConfig(n_steps=200, warmup_steps=50)
 

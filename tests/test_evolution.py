@@ -13,8 +13,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cpgevo import artifacts, checkpoint, config, evolution, memory, runfolder
 from cpgevo.errors import CheckpointError, ConfigError, MissingPathError, RunLockedError
+from cpgevo.evolve import artifacts, checkpoint, config, evolution, memory, runfolder
 
 
 def toy(genes, fparams, fitness_config, osc):

@@ -1,4 +1,4 @@
-"""Evolution with 3-D physics in the loop (cpgevo.fitness3d, [physics]).
+"""Evolution with 3-D physics in the loop (cpgevo.body.fitness3d, [physics]).
 
 Tiny on purpose: populations of 6, 2 starts, horizons of 0.3 s (30 control
 cycles after a 0.1 s warm-up), MuJoCo C physics (no MJX compile) except where
@@ -16,22 +16,13 @@ import jax
 import numpy as np
 import pytest
 
-from cpgevo import (
-    artifacts,
-    balance_run,
-    checkpoint,
-    cli,
-    config,
-    evolution,
-    feedback,
-    fitness,
-    fitness3d,
-    genome,
-    physics,
-    runfolder,
-    walk3d,
-)
+from cpgevo import cli
+from cpgevo.analysis import balance_run
+from cpgevo.body import feedback, fitness3d, physics, walk3d
+from cpgevo.cpg import genome
 from cpgevo.errors import ConfigError, MissingPathError
+from cpgevo.evolve import artifacts, checkpoint, config, evolution, runfolder
+from cpgevo.planar import fitness
 
 
 def tiny3d(**overrides):
@@ -279,6 +270,26 @@ def test_a_run_from_before_physics_resumes(tmp_path, planar_run):
     assert r.status == "finished" and r.generation == 6
 
 
+def test_a_3d_run_from_before_disturbances_resumes_the_same(tmp_path, run3d):
+    """A 3-D config.json without the disturbance keys (written before them)
+    resumes, and to the same result as with them at their defaults."""
+    import shutil
+
+    old, new = tmp_path / "old", tmp_path / "new"
+    shutil.copytree(run3d, old)
+    shutil.copytree(run3d, new)
+    record = json.loads((old / "config.json").read_text())
+    for key in (*physics.DISTURBANCES, "push_window"):
+        del record["config"]["physics"][key]
+    (old / "config.json").write_text(json.dumps(record))
+    a = evolution.resume(old, generations=6, **quiet())
+    b = evolution.resume(new, generations=6, **quiet())
+    assert a.status == b.status == "finished"
+    best = [json.loads((d / "best.json").read_text()) for d in (old, new)]
+    assert best[0]["genes"] == best[1]["genes"]
+    assert best[0]["fitness"] == best[1]["fitness"]
+
+
 def test_presets_and_experiment_configs_load():
     q3 = config.preset("quick3d")
     assert q3.physics.three_d and q3.term_names == physics.TERM_NAMES
@@ -310,11 +321,66 @@ def test_presets_and_experiment_configs_load():
         ({"feedback": "roll:hip_roll:-1"}, "must be a finite number >= 0"),
         ({"feedback": 3}, "physics.feedback: expected a string"),
         ({"feedback_gain_max": 0.0}, "feedback_gain_max must be finite and > 0"),
+        ({"push_impulse": -1.0}, r"physics.push_impulse must be in \[0, 20\]"),
+        ({"mass_range": 1.5}, r"physics.mass_range must be in \[0, 0.9\]"),
+        ({"friction_range": -0.1}, "physics.friction_range must be in"),
+        ({"stiffness_range": 2.0}, "physics.stiffness_range must be in"),
+        ({"slope": 0.5}, "physics.slope must be in"),
+        ({"imu_noise": -1.0}, "physics.imu_noise must be in"),
+        ({"latency": 9}, "physics.latency must be 0..5 cycles"),
+        ({"latency": 1.5}, "physics.latency: expected an integer"),
+        ({"push_impulse": 1.0, "push_window": [0.1, 0.5]}, "physics.push_window"),
+        ({"push_window": [0.2, 0.1]}, "physics.push_window"),
     ],
 )
 def test_bad_physics_config(section, message):
     with pytest.raises(ConfigError, match=message):
         tiny3d(physics=section)
+
+
+def test_bad_disturbance_on_the_command_line_is_one_line(tmp_path, capsys):
+    bad = tmp_path / "bad.toml"
+    bad.write_text('preset = "quick3d"\n[physics]\nmass_range = 2.0\n')
+    code = cli.main(["evolve", "--config", str(bad), "--out", str(tmp_path / "x")])
+    assert code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "physics.mass_range must be in" in err[0]
+    assert not (tmp_path / "x").exists()
+
+
+# -- disturbances in evolution ([physics] push_impulse, ...) -------------------------
+
+
+def test_no_disturbance_settings_are_todays_evaluator(fixture_genes):
+    """An old config.json (no disturbance keys) reads as none: the same
+    evaluator, the same fitness as explicit zeros."""
+    old = {"kind": "3d", "impl": "c", "seconds": 0.3, "starts": 2}
+    ph = tiny3d(physics=old).physics
+    assert not ph.disturbed and fitness3d.disturbances(ph, 0) is None
+    zeros = physics.PhysicsConfig(**old, push_impulse=0.0, latency=0, slope=0.0)
+    assert zeros == ph
+    a = fitness3d.walk_metrics(fixture_genes, ph)
+    b = fitness3d.walk_metrics(fixture_genes, physics.PhysicsConfig(**old))
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k])
+
+
+def test_disturbances_are_drawn_per_start_and_walked(fixture_genes):
+    """Each start past the first draws its disturbance from the run's seed
+    (the same every time, within the ranges); the evaluator walks them."""
+    kw = dict(kind="3d", impl="c", seconds=1.0, starts=3)
+    ph = physics.PhysicsConfig(**kw, push_impulse=2.0, push_window=(0.2, 0.6),
+                               mass_range=0.1, latency=1, slope=0.05)  # fmt: skip
+    d = fitness3d.disturbances(ph, 4)
+    assert d == fitness3d.disturbances(ph, 4) != fitness3d.disturbances(ph, 5)
+    assert len(d) == 3 and d[0] == walk3d.Disturbance()
+    for x in d[1:]:
+        assert 0 <= x.push <= 2.0 and 0.2 <= x.push_start <= 0.6
+        assert 0.9 <= x.mass_scale <= 1.1 and x.latency in (0, 1)
+        assert abs(x.slope) <= 0.05 and x.friction is None
+    plain = fitness3d.walk_metrics(fixture_genes[:1], physics.PhysicsConfig(**kw))
+    hit = fitness3d.walk_metrics(fixture_genes[:1], ph)
+    assert hit["fitness"][0] != plain["fitness"][0]
 
 
 def test_init_from_bad_sources(tmp_path, planar_run):
@@ -391,7 +457,7 @@ DEVICES = textwrap.dedent(
     jax.config.update("jax_compilation_cache_dir", sys.argv[3])
     sys.path.insert(0, sys.argv[4])
     from test_evolution3d import tiny3d, quiet
-    from cpgevo import checkpoint, evolution
+    from cpgevo.evolve import checkpoint, evolution
     out = {"devices": jax.device_count()}
     for name, fb in (("open", "none"), ("closed", "roll:hip_roll:evolve")):
         cfg = tiny3d(evolution={"population": 7, "children": 4}, run={"devices": 0},

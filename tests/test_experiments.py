@@ -124,7 +124,7 @@ def test_feedback_gains_tiny(capsys):
     loop's fitness), the table and the count print."""
     import feedback_gains
 
-    from cpgevo import fitness3d, physics
+    from cpgevo.body import fitness3d, physics
 
     genes = ROOT / "tests" / "fixtures" / "walking_genome_3d.json"
     argv = ["--genes", str(genes), "--draws", "3", "--seconds", "0.5",
@@ -148,7 +148,7 @@ def test_screen_3d_tiny(tmp_path, capsys):
     import numpy as np
     import screen_3d
 
-    from cpgevo import checkpoint, config, evolution
+    from cpgevo.evolve import checkpoint, config, evolution
 
     planar = tmp_path / "planar"
     cfg = config.from_dict(

@@ -6,10 +6,14 @@ import mujoco
 import numpy as np
 import pytest
 
-from cpgevo import balance, cli, feedback, gait, genome, humanoid, oscillator, walker2d
-from cpgevo.controller import Controller
+from cpgevo import cli
+from cpgevo.analysis import balance
+from cpgevo.body import feedback, humanoid
+from cpgevo.cpg import gait, genome, oscillator
+from cpgevo.cpg.controller import Controller
 from cpgevo.errors import ConfigError
-from cpgevo.robot import load_robot
+from cpgevo.model.robot import load_robot
+from cpgevo.planar import walker2d
 
 
 @pytest.mark.parametrize(
@@ -177,7 +181,7 @@ def test_balance_help_documents_the_options(capsys):
 
 
 def test_comparison_statistics_and_table():
-    from cpgevo import balance_compare as bc
+    from cpgevo.analysis import balance_compare as bc
 
     def row(falls, last, dist, stretch, slope=0.4):
         return {

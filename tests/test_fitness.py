@@ -11,8 +11,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from cpgevo import fitness, gait, genome, oscillator, walker2d
+from cpgevo.cpg import gait, genome, oscillator
 from cpgevo.errors import ConfigError
+from cpgevo.planar import fitness, walker2d
 
 SMALL = fitness.FitnessConfig(n_steps=60, warmup_steps=20)
 
@@ -54,7 +55,7 @@ def test_terms_of_a_hand_made_trajectory():
     ]  # fmt: skip
     # ZMP distances outside the support polygon (m); the warm-up's must not count.
     zmp_outside = [9.0, 0.0, 0.01, 0.03, 0.0]
-    acc = fitness._acc_init()
+    acc = fitness.init_sums()
     for t, (obs, z) in enumerate(zip(seq, zmp_outside, strict=True)):
         acc = fitness.accumulate(acc, obs, jnp.float32(z), params, t >= 1, config)
     terms = np.asarray(fitness.terms_from(acc, params, config.n_steps))

@@ -9,8 +9,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from cpgevo import gait, genome, oscillator, robot, walker2d
+from cpgevo.cpg import gait, genome, oscillator
 from cpgevo.errors import ConfigError
+from cpgevo.model import robot
+from cpgevo.planar import walker2d
 
 ROLL_MAX = np.float32(gait.HIP_ROLL_LIMIT[1])  # the limit as float32 holds it
 

@@ -8,7 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from cpgevo import genome
+from cpgevo.cpg import genome
 from cpgevo.errors import ConfigError
 
 # The reading notes' Table IV genes, written out independently of genome.py.

@@ -1,4 +1,4 @@
-"""Tests of cpgevo.humanoid: the MJX environment, its fall handling, its
+"""Tests of cpgevo.body.humanoid: the MJX environment, its fall handling, its
 agreement with MuJoCo C, and the guard against the LAPACK deadlock."""
 
 from __future__ import annotations
@@ -18,7 +18,8 @@ import mujoco
 import numpy as np
 import pytest
 
-from cpgevo import gait, genome, humanoid, oscillator, walk3d
+from cpgevo.body import humanoid, walk3d
+from cpgevo.cpg import gait, genome, oscillator
 from cpgevo.errors import ConfigError
 
 N_COMPARE = 300  # control cycles (3 s) of the MJX-vs-C comparison
@@ -331,7 +332,7 @@ _GUARD_SCRIPT = textwrap.dedent(
     from cpgevo import jaxcache
     jaxcache.setup()
     import jax
-    from cpgevo import humanoid
+    from cpgevo.body import humanoid
     env = humanoid.HumanoidEnv()
     for batch in (1, 16, 64):
         run = humanoid.make_rollout(env, 20)

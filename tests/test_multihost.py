@@ -21,7 +21,7 @@ import jax
 import numpy as np
 import pytest
 
-from cpgevo import checkpoint, multihost
+from cpgevo.evolve import checkpoint, multihost
 
 CONFIG = """\
 preset = "quick"

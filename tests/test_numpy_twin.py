@@ -22,7 +22,9 @@ import numpy as np
 import pytest
 
 from benchmarks import numpy_twin
-from cpgevo import fitness, gait, genome, robot, walker2d
+from cpgevo.cpg import gait, genome
+from cpgevo.model import robot
+from cpgevo.planar import fitness, walker2d
 
 CONFIG = fitness.FitnessConfig(n_steps=150, warmup_steps=50)
 TOL = 1e-4

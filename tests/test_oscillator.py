@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from cpgevo import genome
-from cpgevo import oscillator as osc
+from cpgevo.cpg import genome
+from cpgevo.cpg import oscillator as osc
 from cpgevo.errors import ConfigError
 
 
@@ -120,7 +120,7 @@ def test_matsuoka_conditions_two_neurons():
 
 
 def test_table_iv_oscillates_in_antiphase():
-    from cpgevo import gait
+    from cpgevo.cpg import gait
 
     params = osc.default_params()
     ptp, y = _ptp_late(genome.paper_weights(), params)

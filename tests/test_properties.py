@@ -21,8 +21,10 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from cpgevo import config, fitness, gait, genome, oscillator, ssga
+from cpgevo.cpg import gait, genome, oscillator
 from cpgevo.errors import ConfigError
+from cpgevo.evolve import config, ssga
+from cpgevo.planar import fitness
 
 N_TERMS = fitness.N_TERMS
 assert N_TERMS == config.N_TERMS == 6

@@ -23,8 +23,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cpgevo import checkpoint, cli, config, evolution, runfolder
+from cpgevo import cli
 from cpgevo.errors import ConfigError, InputFileError, MissingPathError
+from cpgevo.evolve import checkpoint, config, evolution, runfolder
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -6,11 +6,11 @@ import importlib.util
 import numpy as np
 import pytest
 
-from cpgevo import render
+from cpgevo.body import render
 from cpgevo.errors import ConfigError, CpgevoError
-from cpgevo.robot import DEFAULT_PATH
+from cpgevo.model.robot import DEFAULT_PATH
 
-ASSET = DEFAULT_PATH  # cpgevo/assets/humanoid.xml, package data
+ASSET = DEFAULT_PATH  # cpgevo/model/assets/humanoid.xml, package data
 
 _SMALL = """
 <mujoco>
@@ -199,7 +199,7 @@ def _run_without_osmesa(code: str, tmp_path, timeout=120):
 def test_missing_osmesa_is_one_clear_error(tmp_path):
     proc = _run_without_osmesa(
         "import numpy as np\n"
-        "from cpgevo import render, robot\n"
+        "from cpgevo.body import render\nfrom cpgevo.model import robot\n"
         "from cpgevo.errors import CpgevoError\n"
         "q = np.tile(robot.load_robot().mj_model.qpos0, (2, 1))\n"
         "try:\n"

@@ -1,4 +1,4 @@
-"""Tests of cpgevo.robot: what it reads from cpgevo/assets/humanoid.xml, checked
+"""Tests of cpgevo.model.robot: what it reads from the robot model, checked
 against MuJoCo's own kinematics, and the model against docs/conventions.md."""
 
 from __future__ import annotations
@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from cpgevo.errors import InputFileError, MissingPathError
-from cpgevo.robot import (
+from cpgevo.model.robot import (
     ARM_JOINT_NAMES,
     DEFAULT_PATH,
     LEG_JOINT_NAMES,

@@ -1,4 +1,4 @@
-"""cpgevo.screen: candidates, the 3-D walks in MJX and MuJoCo C, the rank
+"""cpgevo.analysis.screen: candidates, the 3-D walks in MJX and MuJoCo C, the rank
 correlation, and `cpgevo screen`'s bad input.
 
 One compiled MJX rollout (4 robots, 2 s) is shared by the module.
@@ -11,7 +11,11 @@ import numpy as np
 import pytest
 import scipy.stats
 
-from cpgevo import cli, fitness, genome, screen, walk3d
+from cpgevo import cli
+from cpgevo.analysis import screen
+from cpgevo.body import walk3d
+from cpgevo.cpg import genome
+from cpgevo.planar import fitness, walker2d
 
 FIXTURE = Path(__file__).parent / "fixtures" / "walking_genome.json"
 SECONDS = 2.0  # Table IV falls within it in both physics (standing start)
@@ -49,7 +53,7 @@ def test_collect_candidates_dedups(tmp_path):
 def test_random_walkers_walk_forward():
     walkers = screen.random_walkers(64, seed=3)
     assert 0 < len(walkers) < 64
-    fwd = screen.forward_distance(np.stack([w["genes"] for w in walkers]))
+    fwd = walker2d.forward_distance(np.stack([w["genes"] for w in walkers]))
     assert np.all(fwd >= 0.1)
 
 

@@ -12,8 +12,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cpgevo import cli, config, fitness, runfolder, sharding
+from cpgevo import cli
 from cpgevo.errors import ConfigError
+from cpgevo.evolve import config, runfolder, sharding
+from cpgevo.planar import fitness
 
 
 def test_pad_repeats_the_last_row_and_masks_it():
@@ -87,7 +89,7 @@ SCRIPT = textwrap.dedent(
     import jax
     jax.config.update("jax_compilation_cache_dir", sys.argv[3])
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
-    from cpgevo import checkpoint, config, evolution
+    from cpgevo.evolve import checkpoint, config, evolution
     out = {"devices": jax.device_count()}
     # k = 1 runs on one device; batched k on all of them
     out["meshes"] = [
@@ -180,7 +182,7 @@ BALANCE = textwrap.dedent(
     os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=" + sys.argv[1]
     import jax
     jax.config.update("jax_compilation_cache_dir", sys.argv[3])
-    from cpgevo import balance_run as m
+    from cpgevo.analysis import balance_run as m
     genes, _ = m.load_genes()
     tr = m.simulate(genes, 0.2, [0.01, 0.01, 0.0], seed=0, n_networks=2, devices=0)
     out = {k: tr[k].tolist() for k in ("qpos", "fell", "falls", "learning_rate")}

@@ -14,8 +14,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cpgevo import checkpoint, config, evolution, fitness, ssga
 from cpgevo.errors import ConfigError
+from cpgevo.evolve import checkpoint, config, evolution, ssga
+from cpgevo.planar import fitness
 
 
 def toy(genes, fparams, fitness_config, osc):

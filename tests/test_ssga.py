@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from cpgevo import ssga
+from cpgevo.evolve import ssga
 
 G = 53
 LOW = jnp.full((G,), -3.5, jnp.float32)
@@ -185,8 +185,12 @@ def test_nan_fitness_is_stored_as_worst():
 
 @settings(max_examples=30, deadline=None)
 @given(
+    # No subnormals: XLA on CPU flushes them to zero, so 6e-44 and 0.0 tie
+    # there while Python orders them.
     fitness=st.lists(
-        st.floats(-10, 10, allow_nan=False, width=32), min_size=2, max_size=12
+        st.floats(-10, 10, allow_nan=False, allow_subnormal=False, width=32),
+        min_size=2,
+        max_size=12,
     ),
     data=st.data(),
 )

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from cpgevo import stability
 from cpgevo.errors import ConfigError
+from cpgevo.measure import stability
 
 DT = 0.01
 PERIOD = 0.93  # s, not a multiple of DT: crossings fall between samples

@@ -1,4 +1,4 @@
-"""Closed-loop 3-D walks (cpgevo.walk3d, beyond the paper): MuJoCo C stepped
+"""Closed-loop 3-D walks (cpgevo.body.walk3d, beyond the paper): MuJoCo C stepped
 a cycle at a time against one ``mujoco.rollout``, the closed loop without
 gains against the open loop, MJX against C with feedback, the contact signal
 and evolved gains in the evaluator."""
@@ -11,19 +11,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cpgevo import (
-    feedback,
-    fitness,
-    fitness3d,
-    gait,
-    genome,
-    oscillator,
-    physics,
-    walk3d,
-    walker2d,
-)
-from cpgevo.controller import Controller
-from cpgevo.robot import load_robot
+from cpgevo.body import feedback, fitness3d, physics, walk3d
+from cpgevo.cpg import gait, genome, oscillator
+from cpgevo.cpg.controller import Controller
+from cpgevo.model.robot import load_robot
+from cpgevo.planar import fitness, walker2d
 
 FIXTURE = Path(__file__).parent / "fixtures" / "walking_genome_3d.json"
 
@@ -191,3 +183,169 @@ def test_one_fall_test_scores_walks(ec):
     np.testing.assert_allclose(r["first_fall_s"], [0.05, 0.03, 0.04, 0.02])
     assert r["fell"].tolist() == [False, True, True, True]
     np.testing.assert_allclose(r["forward_m"], [0.04, 0.02, 0.03, 0.01])
+
+
+# -- disturbances (walk3d.Disturbance, MuJoCo C) ------------------------------------
+
+
+@pytest.fixture(scope="module")
+def walk_targets(ec, genes3d):
+    """The fixture gait's leg targets over 0.6 s, for two walks."""
+    env = walk3d.env(ec)
+    t = walk3d.servo_targets(env, genes3d[None], 60)
+    return np.repeat(t, 2, axis=0).astype(np.float64)
+
+
+def test_no_disturbance_is_todays_walk(ec, genes3d, walk_targets):
+    """Disturbance() takes the undisturbed path: open and closed loop bit for
+    bit; a latency of 0 and a push of 0 are no disturbance either."""
+    cp = walk3d.c_physics(ec)
+    qpos, qvel = _starts(ec, 2)
+    ref = cp.walk(qpos, qvel, walk_targets)
+    none = walk3d.Disturbance()
+    np.testing.assert_array_equal(cp.walk(qpos, qvel, walk_targets, none), ref)
+    np.testing.assert_array_equal(
+        cp.walk(qpos, qvel, walk_targets, [none, none.replace(noise_seed=3)]), ref
+    )
+    genes = np.repeat(genes3d[None], 2, axis=0)
+    fb = feedback.parse("roll:hip_roll:1")
+    a = walk3d.c_first_fall(genes, 0.3, ec, 0.02, 5, fb=fb)
+    b = walk3d.c_first_fall(genes, 0.3, ec, 0.02, 5, fb=fb, disturbances=none)
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k])
+
+
+def test_push_changes_momentum_by_its_impulse(ec, walk_targets):
+    """In the air (started 1 m up: only gravity, vertical, and internal
+    forces) a 1.5 N*s side push changes the robot's horizontal momentum by
+    1.5 N*s against an unpushed twin, in its direction, exactly once."""
+    cp = walk3d.c_physics(ec)
+    qpos, qvel = _starts(ec, 2)
+    qpos, qvel = np.repeat(qpos[1:], 2, 0), np.repeat(qvel[1:], 2, 0)  # twins
+    qpos[:, 2] += 1.0
+    push = walk3d.Disturbance(push=1.5, push_angle=np.pi / 2, push_start=0.1)
+    obs = cp.walk(qpos, qvel, walk_targets[:, :40], [walk3d.Disturbance(), push])
+    mass = float(np.sum(cp.model.body_mass))
+    dcom = obs[1, :, 5:7] - obs[0, :, 5:7]  # the CoM's offset from the twin's
+    v = np.diff(dcom, axis=0) / walk3d.DT
+    np.testing.assert_allclose(dcom[:9], 0.0, atol=1e-12)  # before the push
+    np.testing.assert_allclose(v[25:] * mass, [[0.0, 1.5]] * len(v[25:]), atol=1e-3)
+
+
+def test_model_variations_are_what_they_say(ec):
+    cp = walk3d.c_physics(ec)
+    m0, r = cp.model, cp.env.robot
+    d = walk3d.Disturbance(mass_scale=1.1, com_offset=(0.01, 0, 0), friction=0.6,
+                           stiffness_scale=0.8, force_scale=0.5,
+                           slope=0.05)  # fmt: skip
+    m = cp.model_for(d)
+    b = r.root_body
+    assert m is not m0 and cp.model_for(d) is m  # one copy per variation
+    assert m.body_mass[b] == pytest.approx(1.1 * m0.body_mass[b])
+    assert np.sum(m.body_mass) == pytest.approx(
+        np.sum(m0.body_mass) + 0.1 * m0.body_mass[b]
+    )
+    np.testing.assert_allclose(m.body_ipos[b], m0.body_ipos[b] + [0.01, 0, 0])
+    assert np.all(m.geom_friction[:, 0] == 0.6)
+    np.testing.assert_allclose(
+        m.actuator_gainprm[:, 0], 0.8 * m0.actuator_gainprm[:, 0]
+    )
+    np.testing.assert_allclose(m.actuator_biasprm[:, 1], -m.actuator_gainprm[:, 0])
+    np.testing.assert_allclose(m.actuator_forcerange, 0.5 * m0.actuator_forcerange)
+    np.testing.assert_allclose(
+        m.opt.gravity, 9.81 * np.array([-np.sin(0.05), 0, -np.cos(0.05)])
+    )
+    assert m0.body_mass[b] == pytest.approx(cp.env.robot.mj_model.body_mass[b])
+    assert cp.model_for(walk3d.Disturbance(push=1.0)) is m0
+
+
+def test_mass_and_latency_change_the_walk(ec, walk_targets):
+    """A heavier trunk walks differently; a latency of n cycles is the walk of
+    the targets shifted by n (the standing targets first), exactly."""
+    cp = walk3d.c_physics(ec)
+    qpos, qvel = _starts(ec, 2)
+    ref = cp.walk(qpos, qvel, walk_targets)
+    heavy = cp.walk(qpos, qvel, walk_targets, walk3d.Disturbance(mass_scale=1.1))
+    assert np.max(np.abs(heavy - ref)) > 1e-4
+    r = cp.env.robot
+    stand = r.stand_qpos[r.leg_qpos_adr]
+    late = cp.walk(qpos, qvel, walk_targets, walk3d.Disturbance(latency=2))
+    shifted = np.concatenate(
+        [np.broadcast_to(stand, (2, 2, 12)), walk_targets[:, :-2]], axis=1
+    )
+    np.testing.assert_array_equal(late, cp.walk(qpos, qvel, shifted))
+
+
+def test_closed_loop_disturbed_is_the_open_loop_disturbed(ec, genes3d):
+    """G = 0 with a push, a mass change and a latency: the closed loop (its
+    push set per physics step, its latency queue) walks as the open loop's
+    rollout does (to float32 rounding, as without disturbance)."""
+    env, cp = walk3d.env(ec), walk3d.c_physics(ec)
+    qpos, qvel = _starts(ec, 2)
+    qpos, qvel = qpos.astype(np.float32), qvel.astype(np.float32)
+    genes = np.repeat(genes3d[None], 2, axis=0)
+    d = (walk3d.Disturbance(push=0.5, push_angle=1.0, push_start=0.1, latency=1),
+         walk3d.Disturbance(mass_scale=1.2, push=0.3, push_start=0.05))  # fmt: skip
+    W, mu = genome.decode(jnp.asarray(genes))
+    osc = oscillator.default_params()
+    run = jax.jit(lambda *a: walk3d.closed_loop("c", ec, *a, 40, osc, d))
+    closed = np.asarray(run(W, mu, jnp.zeros((2, 12, 5)), qpos, qvel))
+    targets = Controller(reading=ec.reading, feet=env.feet).rollout_genes(
+        jnp.asarray(genes), 40
+    )
+    opened = cp.run(qpos, qvel, np.asarray(targets), d)
+    assert np.max(np.abs(opened - cp.run(qpos, qvel, np.asarray(targets)))) > 1e-3
+    np.testing.assert_allclose(closed, opened, atol=2e-5)
+
+
+def test_bad_disturbances_are_config_errors():
+    from cpgevo.errors import ConfigError
+
+    for kw in (dict(push=-1.0), dict(mass_scale=0.0), dict(latency=1.5),
+               dict(friction=-0.1), dict(slope=1.0),
+               dict(push_duration=0.0)):  # fmt: skip
+        with pytest.raises(ConfigError, match="disturbance"):
+            walk3d.Disturbance(**kw)
+
+
+def test_mjx_disturbed_walk_agrees_with_c(ec, walk_targets):
+    """The same disturbances in MJX (batched model fields through vmap, the
+    push in xfrc_applied per step, the latency on the targets) walk like
+    MuJoCo C over 0.3 s: positions within 2 mm, while the disturbances move
+    the robot by more than twice that."""
+    env, cp = walk3d.env(ec), walk3d.c_physics(ec)
+    qpos, qvel = _starts(ec, 2)
+    qpos, qvel = qpos.astype(np.float32), qvel.astype(np.float32)
+    t = walk_targets[:, :30].astype(np.float32)
+    d = (walk3d.Disturbance(push=0.5, push_angle=np.pi / 2, push_start=0.05,
+                            latency=1, slope=0.05),
+         walk3d.Disturbance(push=0.4, push_start=0.1, mass_scale=1.1, friction=0.8,
+                            stiffness_scale=0.9, force_scale=0.9))  # fmt: skip
+    c = cp.run(qpos, qvel, t, d)
+    assert np.max(np.abs(c[..., :3] - cp.run(qpos, qvel, t)[..., :3])) > 5e-3
+    run = jax.jit(lambda q, v, x: walk3d.observe_mjx(env, q, v, x, d))
+    j = np.asarray(run(jnp.asarray(qpos), jnp.asarray(qvel), jnp.asarray(t)))
+    np.testing.assert_allclose(j[..., :3], c[..., :3], atol=2e-3)
+    np.testing.assert_allclose(j[..., 8:], c[..., 8:], atol=2e-3)
+
+
+def test_imu_noise_reaches_the_feedback_only(ec, genes3d):
+    """IMU noise changes a closed-loop walk with gains; with G = 0 the walk is
+    the undisturbed one, bit for bit (the noise enters through G alone)."""
+    qpos, qvel = _starts(ec, 2)
+    genes = np.repeat(genes3d[None], 2, axis=0)
+    W, mu = genome.decode(jnp.asarray(genes))
+    osc = oscillator.default_params()
+    r = walk3d.env(ec).robot
+    fb = feedback.parse("roll:hip_roll:1,pitch:hip_pitch:1")
+    G = jnp.asarray(np.broadcast_to(feedback.matrix(fb, r, ec.reading), (2, 12, 5)))
+    noisy = (walk3d.Disturbance(imu_noise=0.05, noise_seed=1),
+             walk3d.Disturbance(imu_noise=0.05, noise_seed=2))  # fmt: skip
+    q, v = jnp.asarray(qpos, jnp.float32), jnp.asarray(qvel, jnp.float32)
+
+    def walk(G, d):
+        f = jax.jit(lambda *a: walk3d.closed_loop("c", ec, *a, 30, osc, d))
+        return np.asarray(f(W, mu, G, q, v))
+
+    np.testing.assert_array_equal(walk(0 * G, noisy), walk(0 * G, None))
+    assert np.max(np.abs(walk(G, noisy) - walk(G, None))) > 1e-5

@@ -7,8 +7,9 @@ import mujoco
 import numpy as np
 import pytest
 
-from cpgevo import gait, walker2d
-from cpgevo.robot import load_robot
+from cpgevo.cpg import gait
+from cpgevo.model.robot import load_robot
+from cpgevo.planar import walker2d
 
 
 @pytest.fixture(scope="module")
@@ -328,7 +329,7 @@ def test_walk_trace_zmp_follows_from_its_com():
     """simulate_walk's zmp and zmp_outside, recomputed from its CoM with the
     filter written out here (semi-implicit Euler of the critically damped
     low-pass, started at rest on the start pose's CoM)."""
-    from cpgevo import genome, oscillator
+    from cpgevo.cpg import genome, oscillator
 
     settings = walker2d.WalkSettings()
     geom = walker2d.geometry()

@@ -20,8 +20,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cpgevo import gait
-from cpgevo.robot import Robot, foot_geometry, load_robot
+from cpgevo.cpg import gait
+from cpgevo.model.robot import Robot, foot_geometry, load_robot
 
 if TYPE_CHECKING:
     from cpgevo.measure.terms import WalkSettings

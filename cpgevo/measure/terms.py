@@ -22,10 +22,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cpgevo import gait, oscillator
+from cpgevo.cpg import gait, oscillator
 from cpgevo.errors import ConfigError
 from cpgevo.measure.zmp import DOUBLE_SUPPORT_HEIGHT, ZMP_FILTER_HZ
-from cpgevo.robot import MIN_SOLE_GAP
+from cpgevo.model.robot import MIN_SOLE_GAP
 
 DT = oscillator.CONTROL_PERIOD_S
 

@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cpgevo import oscillator
+from cpgevo.cpg import oscillator
 
 DT = oscillator.CONTROL_PERIOD_S
 # The ZMP's CoM filter and double support (docs/decisions.md, "A ZMP that

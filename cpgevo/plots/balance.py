@@ -13,8 +13,8 @@ from pathlib import Path
 import matplotlib.pyplot as plt
 import numpy as np
 
+from cpgevo.measure.stability import FixedPoint, cobweb
 from cpgevo.plots import save_figure
-from cpgevo.stability import FixedPoint, cobweb
 
 
 def _mark_falls(ax, fall_times, label=True):

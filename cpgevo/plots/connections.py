@@ -1,5 +1,6 @@
-"""Figures of the connection analysis (``cpgevo.connections``): Fig. 7 with edge
-width by importance, and a heat map of importance across genomes."""
+"""Figures of the connection analysis (``cpgevo.analysis.connections``):
+Fig. 7 with edge width by importance, and a heat map of importance across
+genomes."""
 
 from __future__ import annotations
 

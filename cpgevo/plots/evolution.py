@@ -45,7 +45,7 @@ def plot_structure(W: np.ndarray, path, title: str = "", importance=None) -> Pat
             destination i (``genome.decode``); zeros are drawn as no edge.
         path: output image path.
         importance: optional float[12, 12] in W's layout: edge width by it
-            instead (``cpgevo.connections``); edges of importance <= 0 dotted.
+            instead (``cpgevo.analysis.connections``); edges of importance <= 0 dotted.
     """
     plt = _plt()
     W = np.asarray(W, float)

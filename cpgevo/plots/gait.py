@@ -58,7 +58,7 @@ def plot_fig6(trace, path, title="walking pattern", every=8, dt=0.01) -> Path:
     """Fig. 6: stick figures of a walk (sagittal and frontal) and its curves.
 
     Args:
-      trace: a ``cpgevo.walker2d.WalkTrace`` (one genome, arrays ``[T, ...]``).
+      trace: a ``cpgevo.planar.walker2d.WalkTrace`` (one genome, arrays ``[T, ...]``).
       path: PNG path.
       title: figure title.
       every: draw a stick figure every ``every`` control steps.

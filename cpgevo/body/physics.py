@@ -1,0 +1,229 @@
+"""A run's ``[physics]`` section: which robot a run evolves on, the planar
+walker (the paper) or the 3-D humanoid (``cpgevo.body.fitness3d``, beyond the
+paper), and which engine walks the 3-D one.
+
+``kind`` names the robot (``"planar"`` or ``"3d"``), ``impl`` the engine of a
+3-D run (``"c"``, MuJoCo C; ``"mjx"``, MJX; ``"auto"``). The old spellings
+(``kind = "mjx"``, ``impl = "jax"``, of config.json files written before the
+names said the choice) are read as the new ones (:data:`KIND_ALIASES`,
+:data:`IMPL_ALIASES`).
+
+Kept apart from ``fitness3d`` so that reading a config does not load MuJoCo
+or MJX. The 3-D fitness has the planar fitness's six terms, measured on the
+3-D body, and three more (:data:`EXTRA_TERMS`): the mean time to the first
+fall (s), the mean forward speed up to it (m/s) and the fraction of the K
+starts that stay up for the whole horizon.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from cpgevo.cpg.oscillator import CONTROL_PERIOD_S
+from cpgevo.errors import ConfigError
+from cpgevo.measure import terms as fterms
+
+DT = CONTROL_PERIOD_S
+KINDS = ("planar", "3d")
+IMPLS = ("auto", "c", "mjx")
+# Old names, still read: a config.json of an older run resumes with them.
+KIND_ALIASES = {"mjx": "3d"}
+IMPL_ALIASES = {"jax": "mjx"}
+AGGREGATES = ("mean", "worst")
+EXTRA_TERMS = ("survival_s", "forward_speed", "upright_fraction")
+TERM_NAMES = fterms.TERM_NAMES + EXTRA_TERMS
+N_TERMS = len(TERM_NAMES)
+# The [physics] keys that disturb the 3-D walks (0 each: none).
+DISTURBANCES = ("push_impulse", "mass_range", "friction_range", "stiffness_range",
+                "latency", "slope", "imu_noise")  # fmt: skip
+
+
+@dataclasses.dataclass(frozen=True)
+class PhysicsConfig:
+    """A run's ``[physics]`` section (frozen, hashable, JSON-able).
+
+    Attributes:
+        kind: the robot: ``"planar"`` (the paper: the kinematic walker of
+            ``fitness``) or ``"3d"`` (the 3-D humanoid, this module); the old
+            ``"mjx"`` is read as ``"3d"``.
+        impl: the engine of a 3-D run: ``"c"`` (MuJoCo C, float64, via a host
+            call), ``"mjx"`` (MJX, float32) or ``"auto"`` (C on CPU, MJX
+            otherwise); the old ``"jax"`` is read as ``"mjx"``.
+        seconds: horizon S of a 3-D walk (a positive multiple of 0.01 s,
+            longer than ``fitness.warmup_steps``).
+        starts: K, starts per genome (start 0 is the standing start, the
+            others perturbed).
+        joint_noise: standard deviation (rad) of the Gaussian noise on every
+            joint angle of a perturbed start.
+        push: standard deviation (m/s) of the trunk's horizontal velocity at
+            a perturbed start (a push), 0 for none.
+        aggregate: the genome's fitness over its K starts, ``"mean"`` or
+            ``"worst"``.
+        fall_weight, progress_weight: weights of the survival and the forward
+            progress terms (module docstring).
+        feedback: sensory feedback into the oscillator during the 3-D walks
+            (``cpgevo.body.feedback`` spec, e.g. ``"roll:hip_roll:evolve"``;
+            ``"none"``, the paper, by default). A gain ``evolve`` is a gene:
+            the genome grows by one gene per such term, after the 53
+            (``cpgevo.closedloop``). 3-D only: the planar walker has no
+            dynamics, its feedback signals are zero.
+        feedback_gain_max: upper bound of an evolved gain (the lower is 0).
+        push_impulse: disturbances during the walks (beyond the paper, 3-D
+            only; all 0 by default: none): each perturbed start
+            (1..K-1) draws its own (``fitness3d.disturbances``). This one: a
+            push on the trunk of impulse uniform in [0, push_impulse] N*s over
+            0.1 s, in a uniform horizontal direction.
+        push_window: ``[earliest, latest]`` s: when that push begins (uniform).
+        mass_range: the trunk's mass times a uniform draw in [1 - r, 1 + r].
+        friction_range: friction 1.0 times a uniform draw in [1 - r, 1 + r].
+        stiffness_range: servo stiffness times a uniform draw in [1 - r, 1 + r].
+        latency: control latency, a uniform integer 0..latency cycles.
+        slope: floor slope (rad), uniform in [-slope, slope] (> 0 uphill).
+        imu_noise: standard deviation of the noise on the tilt (rad) and gyro
+            (rad/s) read by the feedback (closed loop only).
+    """
+
+    kind: str = "planar"
+    impl: str = "auto"
+    seconds: float = 8.0
+    starts: int = 8
+    joint_noise: float = 0.02
+    push: float = 0.0
+    aggregate: str = "mean"
+    fall_weight: float = 1.0
+    progress_weight: float = 0.2
+    feedback: str = "none"
+    feedback_gain_max: float = 2.0
+    push_impulse: float = 0.0
+    push_window: tuple[float, ...] = (1.0, 6.0)
+    mass_range: float = 0.0
+    friction_range: float = 0.0
+    stiffness_range: float = 0.0
+    latency: int = 0
+    slope: float = 0.0
+    imu_noise: float = 0.0
+
+    def __post_init__(self):
+        for name, aliases in (("kind", KIND_ALIASES), ("impl", IMPL_ALIASES)):
+            value = getattr(self, name)
+            if isinstance(value, str) and value in aliases:
+                object.__setattr__(self, name, aliases[value])
+        for name, valid in (("kind", KINDS), ("impl", IMPLS),
+                            ("aggregate", AGGREGATES)):  # fmt: skip
+            value = getattr(self, name)
+            if value not in valid:
+                raise ConfigError(
+                    f"physics.{name} must be one of {', '.join(valid)}, got {value!r}"
+                )
+        if not isinstance(self.starts, int) or isinstance(self.starts, bool):
+            raise ConfigError(f"physics.starts must be an integer, got {self.starts!r}")
+        if self.starts < 1:
+            raise ConfigError(f"physics.starts must be at least 1, got {self.starts}")
+        # A finite horizon can still overflow in steps (1.8e306 s / 0.01 s).
+        steps = self.seconds / DT if np.isfinite(self.seconds) else 0.0
+        steps = steps if np.isfinite(steps) else 0.0
+        if not (self.seconds > 0 and steps and abs(steps - round(steps)) < 1e-6):
+            raise ConfigError(
+                "physics.seconds must be a positive multiple of the 0.01 s control "
+                f"period, got {self.seconds}"
+            )
+        for name in ("joint_noise", "push", "fall_weight", "progress_weight"):
+            value = getattr(self, name)
+            if not (np.isfinite(value) and value >= 0):
+                raise ConfigError(
+                    f"physics.{name} must be finite and >= 0, got {value}"
+                )
+        if not isinstance(self.feedback, str):
+            raise ConfigError(
+                f"physics.feedback must be a string, got {self.feedback!r}"
+            )
+        fb = self.feedback_config  # validates the spec
+        if fb.terms and not self.three_d:
+            raise ConfigError(
+                'physics.feedback needs kind = "3d": the planar walker has no '
+                "dynamics (its trunk never tilts), so its feedback signals are zero"
+            )
+        g = self.feedback_gain_max
+        if not (np.isfinite(g) and g > 0):
+            raise ConfigError(
+                f"physics.feedback_gain_max must be finite and > 0, got {g}"
+            )
+        self._check_disturbances()
+
+    def _check_disturbances(self):
+        limits = {"push_impulse": 20.0, "mass_range": 0.9, "friction_range": 0.9,
+                  "stiffness_range": 0.9, "slope": 0.3, "imu_noise": 1.0}  # fmt: skip
+        for name, top in limits.items():
+            v = getattr(self, name)
+            if not (np.isfinite(v) and 0 <= v <= top):
+                raise ConfigError(f"physics.{name} must be in [0, {top:g}], got {v}")
+        lat = self.latency
+        if not isinstance(lat, int) or isinstance(lat, bool) or not 0 <= lat <= 5:
+            raise ConfigError(f"physics.latency must be 0..5 cycles, got {lat!r}")
+        w = tuple(self.push_window)
+        ok = len(w) == 2 and all(np.isfinite(x) for x in w) and 0 <= w[0] <= w[1]
+        if not ok or (self.push_impulse > 0 and w[1] + 0.1 > self.seconds):
+            raise ConfigError(
+                "physics.push_window must be [earliest, latest] s with "
+                f"0 <= earliest <= latest <= seconds - 0.1, got {list(w)}"
+            )
+        if self.disturbed and not self.three_d:
+            raise ConfigError(
+                'physics disturbances (push_impulse, ...) need kind = "3d"'
+            )
+
+    @property
+    def disturbed(self) -> bool:
+        """Any disturbance during the walks (``push_impulse``, ...)."""
+        return any(getattr(self, n) for n in DISTURBANCES)
+
+    @property
+    def n_steps(self) -> int:
+        return round(self.seconds / DT)
+
+    @property
+    def three_d(self) -> bool:
+        return self.kind == "3d"
+
+    @property
+    def feedback_config(self):
+        """The parsed ``feedback`` (a ``cpgevo.body.feedback.FeedbackConfig``)."""
+        from cpgevo.body import feedback
+
+        return feedback.parse(self.feedback, evolve=True)
+
+    @property
+    def n_feedback_genes(self) -> int:
+        """Genes after the 53: one per evolved feedback gain."""
+        return len(self.feedback_config.evolved)
+
+
+def term_names(physics: PhysicsConfig | None) -> tuple[str, ...]:
+    """The names of a run's fitness terms (6 planar, 9 in 3-D)."""
+    return TERM_NAMES if physics is not None and physics.three_d else fterms.TERM_NAMES
+
+
+def resolve_impl(impl: str) -> str:
+    """The engine that runs: ``"auto"`` -> ``"c"`` on a CPU backend, ``"mjx"``
+    otherwise (an old ``"jax"`` is ``"mjx"``)."""
+    if impl == "auto":
+        import jax
+
+        return "c" if jax.default_backend() == "cpu" else "mjx"
+    return IMPL_ALIASES.get(impl, impl)
+
+
+def check_processes(physics: PhysicsConfig | None, n_processes: int) -> None:
+    """MuJoCo C runs in one host call of one process: with several processes
+    (``jax.distributed``) a 3-D run needs ``impl = "mjx"`` (untested beyond
+    one process otherwise). Raises ``ConfigError`` before anything is written."""
+    if physics is None or not physics.three_d or n_processes <= 1:
+        return
+    if resolve_impl(physics.impl) == "c":
+        raise ConfigError(
+            'physics.impl = "c" (MuJoCo C, the CPU default) runs in one host call '
+            f"and is not supported across {n_processes} processes; set "
+            '[physics] impl = "mjx"'
+        )

@@ -1,0 +1,310 @@
+"""What a finished run leaves for a reader, and the summary of a run folder.
+
+At the end of a run (or a resume of a finished one) the driver calls
+``write_results`` with the final state's host arrays; it writes, per run::
+
+    best.json         genes, W, mu, fitness, terms, generation, snapshots
+    fig6_gen<g>.png   the best genome's walk at 1/3, 2/3 and the end (Fig. 6)
+    fig7_structure.png, fig8_fitness.png
+
+and for a sweep ``summary.json``, ``summary.md`` and ``tradeoff.png`` beside
+its members. A figure that cannot be drawn is a warning, never a lost run.
+``describe`` is ``cpgevo show``: progress, best and figures of a run or sweep.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+import jax.numpy as jnp
+import numpy as np
+
+from cpgevo.body import feedback
+from cpgevo.cpg import genome
+from cpgevo.errors import CheckpointError, MissingPathError
+from cpgevo.evolve import checkpoint
+from cpgevo.evolve.runfolder import (
+    BEST_FILE,
+    CHECK_FILE,
+    CHECKPOINTS,
+    CONFIG_FILE,
+    METRICS_FILE,
+    STATUS_FILE,
+    SUMMARY_FILE,
+    Member,
+    atomic_write,
+    read_json,
+    read_metrics,
+    read_record,
+    sweep_run_dict,
+    write_json,
+)
+from cpgevo.planar import fitness, walker2d
+from cpgevo.plots import evolution as plots
+from cpgevo.plots.gait import plot_fig6
+
+
+def write_results(
+    run_dir: Path, members: list[Member], tree: dict, sweep, snaps, log
+) -> None:
+    """best.json, figures and (for a sweep) the summary, from the final state's
+    host arrays (``evolution.state_to_tree``, batched for a sweep); ``snaps``
+    are the generations of the snapshots (``evolution.snapshot_generations``)."""
+    names = members[0].cfg.term_names
+    summary = []
+    for i, m in enumerate(members):
+        one = {k: v[i] for k, v in tree.items()} if sweep else tree
+        fit = one["fitness"]
+        b = int(np.argmin(fit))
+        genes = one["genes"][b]
+        gait_genes, fb = feedback.split(genes, m.cfg.physics.feedback_config)
+        W, mu = genome.decode(jnp.asarray(gait_genes))
+        best = {
+            "generation": int(one["generation"]),
+            "fitness": float(fit[b]),
+            "terms": {n: float(v) for n, v in zip(names, one["terms"][b], strict=True)},
+            "genes": [float(g) for g in genes],
+            "W": np.asarray(W).tolist(),
+            "mu": np.asarray(mu).tolist(),
+            **_feedback_record(fb, m.cfg.physics.n_feedback_genes),
+            "snapshots": [
+                {
+                    "generation": int(g),
+                    "fitness": float(one["snap_fitness"][k]),
+                    "genes": [float(x) for x in one["snap_genes"][k]],
+                }
+                for k, g in enumerate(snaps)
+            ],
+        }
+        write_json(m.dir / BEST_FILE, best)
+        if m.cfg.physics.three_d:
+            _check_3d(m.dir, m.cfg, gait_genes, fb, log)
+        if m.cfg.run.figures:
+            _figures(m.dir, m.cfg, one, snaps, log)
+        summary.append(
+            {"name": m.name, "fitness": best["fitness"], "terms": best["terms"]}
+        )
+    if sweep is not None:
+        _write_summary(run_dir, sweep, summary, names, log)
+
+
+def describe_check(c: dict) -> str:
+    """One line of ``fitness3d.check_walk``'s result (``walk_check.json``)."""
+    s, p = c["standing"], c["perturbed"]
+    stand = (
+        f"walks {s['seconds']:g} s at {s['forward_speed']:.3f} m/s"
+        if not s["fell"]
+        else f"falls at {s['first_fall_s']:.2f} s"
+    )
+    speeds = ""
+    if p["stay_up"]:
+        speeds = (
+            f" (speed min {p['speed_up_min']:.3f}, median "
+            f"{p['speed_up_median']:.3f} m/s)"
+        )
+    return (
+        f"MuJoCo C check: from standing {stand}; {p['stay_up']} of {p['starts']} "
+        f"perturbed starts ({p['joint_noise_rad']:g} rad) stay up {p['seconds']:g} s"
+        + speeds
+    )
+
+
+def _feedback_record(fb, n_evolved: int) -> dict:
+    """best.json's feedback keys: the spec with the evolved gains set (what
+    ``cpgevo balance`` walks with) and how many of the genes follow the 53."""
+    if not fb.terms:
+        return {}
+    return {"feedback": fb.describe(), "feedback_genes": n_evolved}
+
+
+def _check_3d(run_dir: Path, cfg, genes, fb, log) -> None:
+    """A 3-D run's best in MuJoCo C beyond its horizon (``walk_check.json``)."""
+    from cpgevo.body import fitness3d
+
+    try:
+        check = fitness3d.check_walk(genes, cfg.fitness, fb=fb)
+        write_json(run_dir / CHECK_FILE, check)
+        log("cpgevo: " + describe_check(check))
+        log(f"cpgevo: pushes, model errors, slopes: cpgevo check {run_dir}")
+    except Exception as err:  # a check must not lose a finished run
+        log(f"cpgevo: warning: the MuJoCo C check of the best failed: {err}")
+
+
+def _figures(run_dir: Path, cfg, one: dict, snaps, log) -> None:
+    """Figs. 6, 7 and 8; one that cannot be drawn is reported, not fatal."""
+    rows = read_metrics(run_dir / METRICS_FILE)
+    try:
+        plots.plot_fitness(rows, run_dir / "fig8_fitness.png")
+        if cfg.physics.three_d:
+            plots.plot_fitness_3d(
+                rows, run_dir / "fig8_3d.png", cfg.fitness_params.desired_speed
+            )
+        b = int(np.argmin(one["fitness"]))
+        W, _ = genome.decode(jnp.asarray(one["genes"][b][: genome.N_GENES]))
+        plots.plot_structure(
+            np.asarray(W),
+            run_dir / "fig7_structure.png",
+            title=f"best at generation {int(one['generation'])}",
+        )
+    except Exception as err:  # figures must not lose a finished run
+        log(f"cpgevo: warning: could not draw Fig. 7 / Fig. 8: {err}")
+    for k, g in enumerate(snaps):
+        if float(one["snap_fitness"][k]) >= fitness.WORST_FITNESS:
+            continue
+        try:
+            n_steps = cfg.fitness.warmup_steps + cfg.fitness.n_steps
+            trace = walker2d.simulate_walk(
+                jnp.asarray(one["snap_genes"][k][: genome.N_GENES]),
+                n_steps=n_steps,
+                osc=cfg.oscillator,
+            )
+            plot_fig6(trace, run_dir / f"fig6_gen{g}.png", title=f"generation {g}")
+        except Exception as err:
+            log(f"cpgevo: warning: Fig. 6 at generation {g} failed: {err}")
+
+
+def _write_summary(out_dir: Path, sweep, summary, names, log) -> None:
+    for row, r in zip(summary, sweep.runs, strict=True):
+        row["fitness_params"] = sweep_run_dict(r)
+    write_json(out_dir / SUMMARY_FILE, {"term_names": list(names), "runs": summary})
+    head = "| run | weights | d_v | d_l | fitness | " + " | ".join(names) + " |"
+    lines = [head, "|" + " --- |" * (5 + len(names))]
+    for row in summary:
+        fp = row["fitness_params"]
+        w = ", ".join(f"{x:g}" for x in fp["weights"])
+        terms = " | ".join(f"{row['terms'][n]:.4g}" for n in names)
+        lines.append(
+            f"| {row['name']} | {w} | {fp['desired_speed']:g} | "
+            f"{fp['desired_step_length']:g} | {row['fitness']:.4g} | {terms} |"
+        )
+    atomic_write(out_dir / "summary.md", "\n".join(lines) + "\n")
+    try:
+        plots.plot_tradeoff(
+            [r["name"] for r in summary],
+            np.array([[r["terms"][n] for n in names] for r in summary]),
+            names,
+            out_dir / "tradeoff.png",
+        )
+    except Exception as err:
+        log(f"cpgevo: warning: could not draw the trade-off plot: {err}")
+
+
+# --- cpgevo show ------------------------------------------------------------------
+
+
+def describe(run_dir: str | os.PathLike) -> str:
+    """A human summary of a run or sweep folder: progress, best, figures."""
+    run_dir = Path(run_dir)
+    if not (run_dir / CONFIG_FILE).is_file():
+        if not run_dir.exists():
+            raise MissingPathError(f"run folder not found: {run_dir}")
+        raise MissingPathError(f"{run_dir} is not a run folder (no {CONFIG_FILE})")
+    record = read_record(run_dir)
+    cfg = record.get("config", {})
+    ev = cfg.get("evolution", {})
+    total = ev.get("generations")
+    lines = [
+        f"{record.get('kind', 'run')}: {run_dir}",
+        f"preset {cfg.get('preset')}, population {ev.get('population')}, "
+        f"children {ev.get('children')}, generations {total}, seed {ev.get('seed')}",
+    ]
+    steps = checkpoint.list_steps(run_dir / CHECKPOINTS)
+    status = _read_optional(run_dir / STATUS_FILE)  # only the speed: {} if torn
+    status = status if isinstance(status, dict) else {}
+    # best.json and summary.json are rebuilt from the newest checkpoint by
+    # `cpgevo resume` (of the sweep, for a member): say so, show the rest.
+    rebuild = f"cpgevo resume {record.get('sweep') or run_dir}"
+    if record.get("kind") == "sweep-member":
+        lines.append(f"member of the sweep {record.get('sweep')}")
+    elif steps:
+        gen = steps[-1]
+        rate = status.get("generations_per_s")
+        speed = f", {rate:.1f} generations/s" if rate else ""
+        lines.append(
+            f"progress: generation {gen} of {total} "
+            f"({100 * gen / max(total or 1, 1):.0f}%){speed}; checkpoints {steps}"
+        )
+    else:
+        lines.append("progress: no checkpoint yet")
+    if record.get("kind") == "sweep":
+        summary = _read_part(run_dir / SUMMARY_FILE, _summary_lines, lines, rebuild)
+        if summary is not None:
+            lines += summary
+            lines.append(
+                f"summary: {run_dir / 'summary.md'}, {run_dir / 'tradeoff.png'}"
+            )
+        else:
+            for r in record.get("runs", []):
+                lines.append(f"  {r['name']}: {run_dir / 'runs' / r['name']}")
+        return "\n".join(lines)
+    best = _read_part(run_dir / BEST_FILE, _best_line, lines, rebuild)
+    if best is not None:
+        lines.append(best)
+        lines.append(f"best genome: {run_dir / BEST_FILE}")
+        check = _read_part(run_dir / CHECK_FILE, describe_check, lines, rebuild)
+        if check is not None:
+            lines.append(check)
+    else:
+        rows = read_metrics(run_dir / METRICS_FILE)
+        if rows:
+            last = rows[-1]
+            finished = steps and total is not None and steps[-1] >= total
+            lines.append(
+                f"best fitness so far {last['best']:.6g} at generation "
+                f"{last['generation']} (from {METRICS_FILE}"
+                + ("" if finished else f"; not finished: cpgevo resume {run_dir}")
+                + ")"
+            )
+    figs = sorted(p.name for p in run_dir.glob("*.png"))
+    if figs:
+        lines.append("figures: " + ", ".join(str(run_dir / f) for f in figs))
+    return "\n".join(lines)
+
+
+# Reading best.json / summary.json: torn or not JSON (CheckpointError), or JSON
+# of another shape.
+_MALFORMED = (CheckpointError, KeyError, TypeError, ValueError, AttributeError)
+
+
+def _read_optional(path: Path) -> Any:
+    """A JSON file that only adds detail: None if missing or unreadable."""
+    try:
+        return read_json(path) if path.is_file() else None
+    except CheckpointError:
+        return None
+
+
+def _best_line(best: Any) -> str:
+    terms = ", ".join(f"{k} {float(v):.4g}" for k, v in best["terms"].items())
+    return (
+        f"best fitness {float(best['fitness']):.6g} at generation "
+        f"{int(best['generation'])} ({terms})"
+        + (f"; feedback {best['feedback']}" if best.get("feedback") else "")
+    )
+
+
+def _summary_lines(summary: Any) -> list[str]:
+    lines = []
+    for r in summary["runs"]:
+        terms = ", ".join(f"{k} {float(v):.4g}" for k, v in r["terms"].items())
+        lines.append(f"  {r['name']}: best {float(r['fitness']):.6g} ({terms})")
+    return lines
+
+
+def _read_part(path: Path, parse, lines: list[str], rebuild: str):
+    """``parse(json of path)``, None if the file is missing; a malformed one
+    adds a line to ``lines`` saying how to rebuild it and gives None."""
+    if not path.is_file():
+        return None
+    try:
+        return parse(read_json(path))
+    except _MALFORMED as err:
+        lines.append(_unreadable(path, err, rebuild))
+        return None
+
+
+def _unreadable(path: Path, err: BaseException, rebuild: str) -> str:
+    why = str(err) if isinstance(err, CheckpointError) else f"{path} is malformed"
+    return f"{why}; `{rebuild}` rebuilds it from the latest checkpoint"

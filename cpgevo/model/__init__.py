@@ -1,0 +1,2 @@
+"""The robot: its MJCF model (package data, ``assets/``) and the one reader
+of it (``robot``). Imports the controller layer only."""
