@@ -776,37 +776,17 @@ def _add_check(sub):
 def _cmd_check(args):
     import math
 
-    from cpgevo.body import feedback
-    from cpgevo.errors import InputFileError, MissingPathError
-    from cpgevo.evolve import runfolder
+    from cpgevo.body import check
+    from cpgevo.evolve import artifacts
 
     if not (math.isfinite(args.seconds) and args.seconds >= 0.1):
         raise ConfigError(f"--seconds must be at least 0.1, got {args.seconds}")
     if args.starts < 1:
         raise ConfigError(f"--starts must be >= 1, got {args.starts}")
-    run_dir = Path(args.dir)
-    record, cfg = runfolder.read_config(run_dir)
-    if record["kind"] == "sweep":
-        raise ConfigError(f"{run_dir} is a sweep: check one of its runs/<name>")
-    if not cfg.physics.three_d:
-        raise ConfigError(
-            f"{run_dir} is a planar run: cpgevo check walks 3-D runs "
-            '([physics] kind = "3d")'
-        )
-    best = runfolder.best_file(run_dir)
-    if best is None:
-        raise MissingPathError(f"{run_dir} has no best.json (not finished)")
-    data = runfolder.read_json(best)
-    genes = data.get("genes") if isinstance(data, dict) else None
-    if not isinstance(genes, list):
-        raise InputFileError(f"{best} has no genes")
-    gait_genes, fb = feedback.split(genes, cfg.physics.feedback_config)
-    from cpgevo.body import check
-
-    c = check.run_check(gait_genes, cfg.fitness, fb=fb, seconds=args.seconds,
-                        starts=args.starts, seed=args.seed, quick=args.quick,
-                        log=_log)  # fmt: skip
-    paths = check.write(run_dir, c)
+    c, paths = artifacts.check_run(
+        args.dir, seconds=args.seconds, starts=args.starts, seed=args.seed,
+        quick=args.quick, log=_log,
+    )  # fmt: skip
     print(check.summary(c))
     print(f"check: {c['wall_s']:.0f} s; " + ", ".join(str(p) for p in paths))
     return 0

@@ -23,7 +23,12 @@ import numpy as np
 
 from cpgevo.body import feedback
 from cpgevo.cpg import genome
-from cpgevo.errors import CheckpointError, MissingPathError
+from cpgevo.errors import (
+    CheckpointError,
+    ConfigError,
+    InputFileError,
+    MissingPathError,
+)
 from cpgevo.evolve import checkpoint
 from cpgevo.evolve.runfolder import (
     BEST_FILE,
@@ -130,6 +135,35 @@ def _check_3d(run_dir: Path, cfg, genes, fb, log) -> None:
         log(f"cpgevo: pushes, model errors, slopes: cpgevo check {run_dir}")
     except Exception as err:  # a check must not lose a finished run
         log(f"cpgevo: warning: the MuJoCo C check of the best failed: {err}")
+
+
+def check_run(run_dir, *, log=print, **options) -> tuple[dict, list[Path]]:
+    """``cpgevo check``: a finished 3-D run's best (with its evolved feedback)
+    through ``body.check.run_check`` (``options``: seconds, starts, seed,
+    quick), written into the run folder. A sweep, a planar run or a run
+    without best.json is a one-line error before anything is walked."""
+    from cpgevo.body import check
+    from cpgevo.evolve.runfolder import best_file, read_config
+
+    run_dir = Path(run_dir)
+    record, cfg = read_config(run_dir)
+    if record["kind"] == "sweep":
+        raise ConfigError(f"{run_dir} is a sweep: check one of its runs/<name>")
+    if not cfg.physics.three_d:
+        raise ConfigError(
+            f"{run_dir} is a planar run: cpgevo check walks 3-D runs "
+            '([physics] kind = "3d")'
+        )
+    best = best_file(run_dir)
+    if best is None:
+        raise MissingPathError(f"{run_dir} has no best.json (not finished)")
+    data = read_json(best)
+    genes = data.get("genes") if isinstance(data, dict) else None
+    if not isinstance(genes, list):
+        raise InputFileError(f"{best} has no genes")
+    gait_genes, fb = feedback.split(genes, cfg.physics.feedback_config)
+    c = check.run_check(gait_genes, cfg.fitness, fb=fb, log=log, **options)
+    return c, check.write(run_dir, c)
 
 
 def _figures(run_dir: Path, cfg, one: dict, snaps, log) -> None:
