@@ -217,6 +217,14 @@ def summary_table(results: dict) -> list[str]:
                 f"| mujoco.rollout {row['rollout']:,.0f} "
                 f"| {row['closed_loop_c'] / row['rollout']:.2f}x |"
             )
+    for row in ev3.get("result", {}).get("rows", []):
+        if "disturbed_c" in row:
+            out.append(
+                f"| 3-D evaluator, every disturbance on (MuJoCo C), {row['batch']} "
+                f"robots | {row['disturbed_c']:,.0f} control steps/s "
+                f"| mujoco.rollout {row['rollout']:,.0f} "
+                f"| {row['disturbed_c'] / row['rollout']:.2f}x |"
+            )
     sc = results.get("scaling", {})
     if "result" in sc:
         r = sc["result"]

@@ -17,7 +17,12 @@ warm-up:
   ``cpgevo.body.walk3d``, one host call per control step (MuJoCo C stepped a
   cycle at a time, its float64 state in and out of JAX as raw bits);
 * ``evaluator MJX``: the evaluator with ``impl = "mjx"`` (MJX, float32),
-  the GPU path, fewer repeats.
+  the GPU path, fewer repeats;
+* ``disturbed``: the C evaluator with every ``[physics]`` disturbance on
+  (pushes of up to 2 N*s, mass, friction and stiffness +-20 %, up to one
+  cycle of latency, a slope of up to 0.05 rad; ``fitness3d.disturbances``):
+  K = 2 starts of b/2 genomes, so b robots, half of them disturbed (start 0
+  is the nominal walk); even batches only.
 
 Compile times are lower + compile of the jitted evaluator. Prints markdown.
 
@@ -95,6 +100,19 @@ def measure(batches=(1, 16, 64, 256), n_steps=100, repeats=3, mjx=True) -> dict:
         jax.block_until_ready(compiled(gf))
         t = _median(lambda c=compiled: c(gf), repeats)  # noqa: B023
         row["closed_loop_c"] = b * n_steps / t
+        if b % 2 == 0:  # K = 2 starts of b / 2 genomes, every disturbance on
+            ph = physics.PhysicsConfig(
+                kind="3d", impl="c", seconds=seconds, starts=2, push_impulse=2.0,
+                push_window=(0.1, max(0.1, seconds - 0.2)), mass_range=0.2,
+                friction_range=0.2, stiffness_range=0.2, latency=1, slope=0.05,
+            )  # fmt: skip
+            ev = fitness3d.evaluator(ph, 0)
+            fn = jax.jit(lambda x, ev=ev: ev(x, params, fc_short, osc))
+            gd = g[: b // 2]
+            compiled = fn.lower(gd).compile()
+            jax.block_until_ready(compiled(gd))
+            t = _median(lambda c=compiled: c(gd), repeats)  # noqa: B023
+            row["disturbed_c"] = b * n_steps / t
         row["threads"] = cphys.threads
         rows.append(row)
         print(json.dumps(row), flush=True)
@@ -103,7 +121,7 @@ def measure(batches=(1, 16, 64, 256), n_steps=100, repeats=3, mjx=True) -> dict:
 
 def markdown(result: dict) -> str:
     rows = result["rows"]
-    mjx = "evaluator_jax" in rows[0]
+    mjx = "evaluator_mjx" in rows[0]
     lines = [
         "3-D evaluator (cpgevo.body.fitness3d), a walking gait (the 3-D fixture), "
         f"{rows[0]['steps']} control steps, {rows[0]['threads']} threads. Control "
@@ -111,11 +129,11 @@ def markdown(result: dict) -> str:
         "at the same batch, measured in the same run.",
         "",
         "| robots | mujoco.rollout | evaluator C | C / rollout | closed loop C "
-        "| closed / rollout |"
+        "| closed / rollout | disturbed C | disturbed / rollout |"
         + (" evaluator MJX | MJX / rollout |" if mjx else "")
         + " compile C (s) |"
         + (" compile MJX (s) |" if mjx else ""),
-        "| ---: | ---: | ---: | ---: | ---: | ---: |"
+        "| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"
         + (" ---: | ---: |" if mjx else "")
         + " ---: |"
         + (" ---: |" if mjx else ""),
@@ -127,11 +145,15 @@ def markdown(result: dict) -> str:
             f"{r['evaluator_c'] / base:.2f} | {r['closed_loop_c']:,.0f} | "
             f"{r['closed_loop_c'] / base:.2f} |"
         )
+        if "disturbed_c" in r:
+            line += f" {r['disturbed_c']:,.0f} | {r['disturbed_c'] / base:.2f} |"
+        else:
+            line += " - | - |"
         if mjx:
-            line += f" {r['evaluator_jax']:,.0f} | {r['evaluator_jax'] / base:.3f} |"
+            line += f" {r['evaluator_mjx']:,.0f} | {r['evaluator_mjx'] / base:.3f} |"
         line += f" {r['compile_c_s']:.1f} |"
         if mjx:
-            line += f" {r['compile_jax_s']:.1f} |"
+            line += f" {r['compile_mjx_s']:.1f} |"
         lines.append(line)
     return "\n".join(lines)
 

@@ -74,13 +74,13 @@ def bench_jax(population, children, chunk, reps, speculative=True):
     rs = init(jax.random.key(0), fp)
     jax.block_until_ready(rs)
     run = evolution._chunk_fn(cfg, ev, False)
-    stop = jnp.int32(cfg.evolution.generations)
+    stop = (jnp.int32(cfg.evolution.generations), jnp.int32(0), jnp.bool_(False))
     t = time.perf_counter()
-    state = {"rs": jax.block_until_ready(run(rs, fp, stop)[0])}
+    state = {"rs": jax.block_until_ready(run(rs, fp, *stop)[0])}
     compile_s = time.perf_counter() - t
 
     def once():
-        state["rs"] = jax.block_until_ready(run(state["rs"], fp, stop)[0])
+        state["rs"] = jax.block_until_ready(run(state["rs"], fp, *stop)[0])
 
     return chunk / _median_time(once, reps), compile_s
 
@@ -97,7 +97,7 @@ def bench_speculative(population, generations, widths, chunk=1000):
     fp = evolution.fitness_params(base.fitness_params)
     rs0 = evolution._initial_fn(base, ev, False)(jax.random.key(0), fp)
     jax.block_until_ready(rs0)
-    stop = jnp.int32(generations)
+    stop = (jnp.int32(generations), jnp.int32(0), jnp.bool_(False))
     rows, ref = [], None
     for width in (None, *widths):
         spec = {"speculative": width is not None, "speculative_batch": width or 1}
@@ -105,12 +105,12 @@ def bench_speculative(population, generations, widths, chunk=1000):
             base, evolution=dataclasses.replace(base.evolution, **spec)
         )
         t = time.perf_counter()
-        run = evolution._chunk_fn(cfg, ev, False).lower(rs0, fp, stop).compile()
+        run = evolution._chunk_fn(cfg, ev, False).lower(rs0, fp, *stop).compile()
         compile_s = time.perf_counter() - t
         rs = rs0
         t = time.perf_counter()
         for _ in range(-(-generations // chunk)):
-            rs = run(rs, fp, stop)[0]
+            rs = run(rs, fp, *stop)[0]
         jax.block_until_ready(rs)
         gps = generations / (time.perf_counter() - t)
         tree = evolution.state_to_tree(rs)

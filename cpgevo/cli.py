@@ -757,8 +757,10 @@ def _add_check(sub):
         "model variations (mass, friction, servo stiffness, latency) and "
         "slopes, and straight from standing (speed, drift, heading); the "
         "check's own random streams (--seed), so two runs' checks compare. "
-        "Writes check.json, check.md and check.png in RUN_DIR "
-        "(cpgevo/body/check.py).",
+        "Writes check.json, check.md and check.png in RUN_DIR, then push.mp4: "
+        "the best from standing pushed 1.5 N*s to the left at 4 s and to the "
+        "right 2 s later (GIF if MP4 fails; without OpenGL check.json says "
+        "why) (cpgevo/body/check.py).",
     )
     p.add_argument("dir", metavar="RUN_DIR", help="a finished 3-D run folder")
     p.add_argument(
@@ -771,6 +773,10 @@ def _add_check(sub):
     p.add_argument(
         "--quick", action="store_true", help="a smaller set of disturbances (tests)"
     )
+    p.add_argument(
+        "--no-video", dest="video", action="store_false",
+        help="skip push.mp4 (about 30 s of software rendering on 2 cores)",
+    )  # fmt: skip
 
 
 def _cmd_check(args):
@@ -785,10 +791,13 @@ def _cmd_check(args):
         raise ConfigError(f"--starts must be >= 1, got {args.starts}")
     c, paths = artifacts.check_run(
         args.dir, seconds=args.seconds, starts=args.starts, seed=args.seed,
-        quick=args.quick, log=_log,
+        quick=args.quick, log=_log, video=args.video,
     )  # fmt: skip
     print(check.summary(c))
     print(f"check: {c['wall_s']:.0f} s; " + ", ".join(str(p) for p in paths))
+    line = check.describe_video(c, args.dir)
+    if line is not None:
+        print(line)
     return 0
 
 

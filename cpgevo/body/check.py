@@ -33,18 +33,38 @@ pushes, variations and slopes all use group ``"disturbed"``'s starts, at
 The gait period (for the push phases) is that of the open-loop servo
 targets: the mean interval between upward zero crossings of the left hip
 pitch target about its mean, over at least 10 s (the first fifth left out).
+
+The video (:func:`push_video`, ``push.mp4``, after the report is written):
+the best from the standing start, pushed on the trunk with
+:data:`VIDEO_PUSH_NS` over :data:`PUSH_DURATION` to its left (+y) at
+:data:`SETTLE_S` and to its right :data:`VIDEO_GAP_S` later, in one walk of
+:data:`VIDEO_SECONDS` (or until :data:`VIDEO_AFTER_FALL_S` after a fall),
+``qpos`` every control cycle, rendered by ``render.render_rollout`` (a
+camera tracking the trunk from the front, :data:`VIDEO_CAMERA`; no text:
+render has no overlays). ``walk3d.Disturbance`` holds one push, so the walk
+is stepped a cycle at a time (``CPhysics.start`` / ``step``, each cycle given
+the push whose window is on or next: the force in ``xfrc_applied`` before
+every physics step, as the closed loop of the report's pushes), open loop or
+with the evolved feedback; one push so stepped is ``CPhysics.rollout``'s walk
+(tested).
 """
 
 from __future__ import annotations
 
+import copy
 import json
 import time
 from pathlib import Path
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
-from cpgevo.body import fitness3d, humanoid, walk3d
+from cpgevo.body import feedback, fitness3d, humanoid, walk3d
 from cpgevo.body.walk3d import Disturbance
+from cpgevo.cpg import genome, oscillator
+from cpgevo.cpg.controller import Controller
+from cpgevo.errors import CpgevoError
 from cpgevo.measure import terms as fterms
 
 CHECK_STREAM = 0xC4EC0
@@ -71,6 +91,18 @@ VARIATIONS = {
     ),  # fmt: skip
 }
 SLOPES_DEG = (-4.0, -2.0, 2.0, 4.0)  # > 0 uphill
+# The video (push.mp4): the issue's (#21) side push, to the left then the right.
+VIDEO_FILE = "push.mp4"
+VIDEO_PUSH_NS = 1.5  # N*s over PUSH_DURATION, the first at SETTLE_S
+VIDEO_PUSHES = ("left", "right")  # DIRECTIONS: to the robot's left (+y), then back
+VIDEO_GAP_S = 2.0  # s from the first push's start to the second's
+VIDEO_SECONDS = 8.0  # s of walk, or until VIDEO_AFTER_FALL_S after a fall
+VIDEO_AFTER_FALL_S = 1.0
+VIDEO_SIZE = (480, 360)  # px; software GL: about 0.15 s a frame on 2 busy cores
+VIDEO_FPS = 25
+# render.tracking_camera: in front of the robot, a little to its right (azimuth
+# 180 looks back along -x), so a side push moves it across the picture.
+VIDEO_CAMERA = {"distance": 1.8, "azimuth": 160.0, "elevation": -15.0}
 
 
 def group_seed(seed: int, group: str) -> int:
@@ -330,3 +362,195 @@ def write(run_dir, c: dict) -> list[Path]:
     md.write_text(markdown(c))
     plot_check(c, png, title=f"cpgevo check: {run_dir.name}")
     return [js, md, png]
+
+
+# -- the video -------------------------------------------------------------------
+
+
+def video_pushes(seconds: float) -> tuple[Disturbance, ...]:
+    """The video's two pushes (module docstring) in a walk of ``seconds``: the
+    first at ``SETTLE_S`` (at most half the walk), the second ``VIDEO_GAP_S``
+    later (at most a quarter of the walk, at least one push's duration)."""
+    first = min(SETTLE_S, seconds / 2)
+    gap = max(min(VIDEO_GAP_S, seconds / 4), PUSH_DURATION)
+    return tuple(
+        Disturbance(push=VIDEO_PUSH_NS, push_angle=DIRECTIONS[name],
+                    push_start=first + k * gap, push_duration=PUSH_DURATION)
+        for k, name in enumerate(VIDEO_PUSHES)
+    )  # fmt: skip
+
+
+def push_walk(
+    genes,
+    fconfig: fterms.FitnessConfig | None = None,
+    fb=None,
+    seconds: float = VIDEO_SECONDS,
+    pushes: tuple[Disturbance, ...] | None = None,
+) -> dict:
+    """The video's walk in MuJoCo C (float64, arms at 0) from the standing
+    start, one control cycle at a time (module docstring).
+
+    Args:
+      genes, fconfig, fb: as :func:`run_check` (``fb``: the closed loop).
+      seconds: the walk's length (s); it ends ``VIDEO_AFTER_FALL_S`` after a
+        first fall (``humanoid.fallen``).
+      pushes: the pushes, by start time, each one's window before the next's
+        (default :func:`video_pushes`; ``()`` for none).
+
+    Returns:
+      ``qpos`` [T, nq] (after each 0.01 s cycle), ``seconds`` walked,
+      ``fell_s`` (the end of the cycle of the first fall, or None).
+    """
+    fconfig = fterms.default_config() if fconfig is None else fconfig
+    cfg = fitness3d.env_config(fconfig)
+    fb = fb if fb is not None and fb.on else None
+    genes = np.asarray(genes, np.float32).reshape(-1)
+    pushes = video_pushes(seconds) if pushes is None else tuple(pushes)
+    e, cphys = walk3d.env(cfg), walk3d.c_physics(cfg)
+    t = walk3d.n_steps(seconds)
+    qpos0, qvel0 = humanoid.starts(e.robot, 1)
+    if fb is None:
+        targets = walk3d.servo_targets(e, genes[None], t)[0]
+    else:
+        # As c_first_fall's closed loop: the start enters JAX as float32.
+        qpos0 = qpos0.astype(np.float32).astype(np.float64)
+        cycle, osc_state = _feedback_cycle(genes, cfg, fb)
+    state, senses = cphys.start(qpos0, qvel0)
+    m, n_sub = cphys.model, cfg.n_substeps
+    # The physics step after each push's last: a cycle is given the first
+    # push not over before it starts, else the last (whose force is then 0:
+    # a push is set, or cleared, before every physics step, so none lingers
+    # in the state's xfrc_applied).
+    ends = [sum(walk3d.push_steps(p, m.opt.timestep)[:2]) for p in pushes]
+    nq, after = m.nq, int(round(VIDEO_AFTER_FALL_S / walk3d.DT))
+    qpos, fell_at = [], None
+    for k in range(t):
+        if fb is None:
+            q = targets[k]
+        else:
+            osc_state, q = cycle(osc_state, senses[0])
+        on = [p for p, end in zip(pushes, ends, strict=True) if k * n_sub < end]
+        dists = (on or pushes[-1:])[:1] or None
+        state, obs, senses = cphys.step(state, np.asarray(q)[None], dists)
+        qpos.append(state[0, 1 : 1 + nq].copy())
+        if not np.all(np.isfinite(qpos[-1])):
+            qpos.pop()  # nothing left to show
+            fell_at = k if fell_at is None else fell_at
+            break
+        if fell_at is None and humanoid.fallen(
+            obs[0, 4], obs[0, 2], np.all(np.isfinite(obs[0])), cfg
+        ):
+            fell_at = k
+        if fell_at is not None and k - fell_at >= after:
+            break
+    return {
+        "qpos": np.asarray(qpos),
+        "seconds": len(qpos) * walk3d.DT,
+        "fell_s": None if fell_at is None else (fell_at + 1) * walk3d.DT,
+    }
+
+
+def _feedback_cycle(genes, cfg: humanoid.HumanoidConfig, fb):
+    """``(cycle, osc_state)``: ``cycle(osc_state, senses[9]) -> (osc_state,
+    q[12])``, jitted, one cycle of ``walk3d.closed_loop``'s oscillator with
+    feedback ``fb`` (``closed_loop`` returns no ``qpos``), and the start
+    state. Compiled alone, not in ``closed_loop``'s scan, its float32 differs
+    in the last digits (a few 1e-6 rad), so the walk follows the report's to
+    within millimetres until a fall magnifies it."""
+    e = walk3d.env(cfg)
+    W, mu = genome.decode(jnp.asarray(genes))
+    G = jnp.asarray(feedback.matrix(fb, e.robot, cfg.reading))
+    osc = e.osc_params
+
+    @jax.jit
+    def cycle(s, senses):
+        tilt = humanoid.quat_to_tilt(senses[:4])
+        u = G @ feedback.signals(tilt, senses[4:7], senses[7:9])
+        legs = Controller(osc=osc.replace(tonic=osc.tonic + u),
+                          reading=cfg.reading, feet=e.feet)  # fmt: skip
+        s, _, q = legs.step(W, mu, s)
+        return s, q
+
+    return cycle, oscillator.default_state()
+
+
+def push_video(
+    run_dir,
+    c: dict,
+    genes,
+    fconfig: fterms.FitnessConfig | None = None,
+    fb=None,
+    seconds: float = VIDEO_SECONDS,
+    size: tuple[int, int] = VIDEO_SIZE,
+    fps: int = VIDEO_FPS,
+) -> dict:
+    """``push.mp4`` (GIF if the MP4 writer fails) of :func:`push_walk` in
+    ``run_dir``, after the report: its fields are added to check ``c`` and
+    ``check.json`` is written again. The fields: ``video`` (the file's name
+    in ``run_dir``) or ``video_error`` (one line: no OpenGL here, or no
+    writer), and ``video_walk`` (pushes, seconds walked, first fall)."""
+    from cpgevo.body import render
+
+    t0 = time.perf_counter()
+    run_dir = Path(run_dir)
+    fconfig = fterms.default_config() if fconfig is None else fconfig
+    pushes = video_pushes(seconds)
+    walk = push_walk(genes, fconfig, fb, seconds, pushes)
+    fields = {
+        "video_walk": {
+            "pushes": [
+                {
+                    "direction": name,
+                    "impulse_Ns": p.push,
+                    "start_s": p.push_start,
+                    "duration_s": p.push_duration,
+                }
+                for name, p in zip(VIDEO_PUSHES, pushes, strict=True)
+            ],
+            "seconds": walk["seconds"],
+            "fell_s": walk["fell_s"],
+            "size": list(size),
+            "fps": fps,
+        }
+    }
+    # The physics model itself (floor, options), copied: render sizes its
+    # offscreen buffer on the model.
+    model = copy.copy(walk3d.env(fitness3d.env_config(fconfig)).mj_model)
+    try:
+        path = render.render_rollout(
+            model, walk["qpos"], run_dir / VIDEO_FILE, dt=walk3d.DT, fps=fps,
+            width=size[0], height=size[1],
+            camera=render.tracking_camera(model, **VIDEO_CAMERA),
+        )  # fmt: skip
+    except (CpgevoError, OSError, RuntimeError, ValueError, ImportError) as err:
+        # render.py turns a GL failure into one CpgevoError line; the rest
+        # are the GIF writer's, after the MP4 writer failed.
+        line = str(err).strip().splitlines()[0] if str(err).strip() else ""
+        fields["video_error"] = line or type(err).__name__
+    else:
+        fields["video"] = path.name
+    fields["video_walk"]["wall_s"] = time.perf_counter() - t0
+    for key in ("video", "video_error"):
+        c.pop(key, None)
+    c.update(fields)
+    (run_dir / FILES[0]).write_text(json.dumps(c, indent=1) + "\n")
+    return fields
+
+
+def describe_video(c: dict, run_dir) -> str | None:
+    """The printed line about the video of check ``c`` (None if not tried)."""
+    w = c.get("video_walk")
+    if w is None:
+        return None
+    if "video" not in c:
+        return f"video: skipped ({c.get('video_error')})"
+    # A walk that falls ends VIDEO_AFTER_FALL_S later: maybe before a push.
+    pushes = ", ".join(
+        f"{p['direction']} at {p['start_s']:g} s"
+        for p in w["pushes"] if p["start_s"] < w["seconds"]
+    )  # fmt: skip
+    fall = f"falls at {w['fell_s']:.2f} s" if w["fell_s"] is not None else "stays up"
+    return (
+        f"video: {Path(run_dir) / c['video']} ({w['seconds']:.1f} s; "
+        f"{w['pushes'][0]['impulse_Ns']:g} N*s pushes {pushes or 'none'}; {fall})"
+    )

@@ -48,11 +48,15 @@ starts (``aggregate = "worst"`` takes the maximum).
 The K starts are drawn once per run from its seed (common random numbers): a
 genome keeps its fitness, so the steady-state GA's elitism is not fooled by a
 lucky draw that would otherwise stay in the population forever, and a resumed
-run is the same run. Robustness to starts not seen in evolution is checked
-separately (``check_walk``; in MJX ``walk3d.robustness``, docs/results.md;
-pushes, model errors and slopes: ``cpgevo.body.check``). With ``[physics]``
-disturbances (``push_impulse``, ...) each start k > 0 also walks with its own
-``walk3d.Disturbance``, drawn once per run (:func:`disturbances`).
+run is the same run. With ``physics.redraw_every = R`` the draw changes every
+R generations (the evaluator's ``draw``, traced: one program for every draw;
+the driver walks the whole population again on each new draw, so within a
+block every genome is scored on the same starts). Robustness to starts not
+seen in evolution is checked separately (``check_walk``; in MJX
+``walk3d.robustness``, docs/results.md; pushes, model errors and slopes:
+``cpgevo.body.check``). With ``[physics]`` disturbances (``push_impulse``,
+...) each start k > 0 also walks with its own ``walk3d.Disturbance``, drawn
+with the starts (:func:`disturbances`).
 
 3-D measurements (docs/decisions.md, "Beyond the paper"): support is the lower
 sole, switching when it rises ``SUPPORT_SWITCH_HEIGHT`` above the other; a
@@ -97,9 +101,11 @@ def env_config(fitness_config: fterms.FitnessConfig) -> humanoid.HumanoidConfig:
 # -- starts -----------------------------------------------------------------------
 
 
-def starts(physics: PhysicsConfig, seed: int, robot) -> tuple[np.ndarray, np.ndarray]:
+def starts(physics: PhysicsConfig, seed: int, robot,
+           draw: int = 0) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
     """The K start states of a run: ``qpos[K, nq]`` and ``qvel[K, nv]``
-    (``humanoid.starts``, the ``"run"`` stream).
+    (``humanoid.starts``, the ``"run"`` stream; ``draw`` > 0: the run's
+    draw of that number, ``physics.redraw_every``).
 
     Start 0 is the ``stand`` keyframe at rest; starts 1..K-1 add
     ``joint_noise`` rad of Gaussian noise to every leg and arm joint and
@@ -107,24 +113,28 @@ def starts(physics: PhysicsConfig, seed: int, robot) -> tuple[np.ndarray, np.nda
     ``seed`` (the same K starts for every evaluation of the run).
     """
     return humanoid.starts(robot, physics.starts, physics.joint_noise,
-                           physics.push, seed, stream="run")  # fmt: skip
+                           physics.push, seed, stream="run", draw=draw)  # fmt: skip
 
 
 DISTURBANCE_STREAM = 0xD157  # with a run's seed: its starts' disturbances
 
 
-def disturbances(physics: PhysicsConfig, seed: int) -> tuple | None:
+@functools.lru_cache(maxsize=64)
+def disturbances(physics: PhysicsConfig, seed: int, draw: int = 0) -> tuple | None:
     """The K starts' ``walk3d.Disturbance`` of a run (``[physics]``
     ``push_impulse``, ...), None without any: start 0 stays the nominal
     walk; start k draws, from one NumPy stream ``[DISTURBANCE_STREAM, seed]``
+    (``[DISTURBANCE_STREAM, seed, draw]`` for a draw > 0)
     (the same K for every evaluation of the run, like the starts), in this
     order: the push's impulse, direction, start; mass, friction and stiffness
     scales; latency; slope (each drawn whether used or not, so one setting
-    does not move another's numbers). Its IMU noise stream is ``[seed, k]``.
+    does not move another's numbers). Its IMU noise stream is ``[seed, k]``
+    (``[seed, k, draw]``).
     """
     if not physics.disturbed:
         return None
-    rng = np.random.default_rng([DISTURBANCE_STREAM, seed])
+    extra = [draw] * (draw > 0)
+    rng = np.random.default_rng([DISTURBANCE_STREAM, seed] + extra)
     k = physics.starts
     u = rng.random((k, 8))
     lo, hi = physics.push_window
@@ -142,7 +152,9 @@ def disturbances(physics: PhysicsConfig, seed: int) -> tuple | None:
             latency=int(np.floor(a[6] * (physics.latency + 1))),
             slope=physics.slope * (2 * a[7] - 1),
             imu_noise=physics.imu_noise,
-            noise_seed=int(np.random.SeedSequence([seed, i]).generate_state(1)[0]),
+            noise_seed=int(
+                np.random.SeedSequence([seed, i] + extra).generate_state(1)[0]
+            ),
         ))  # fmt: skip
     return tuple(out)
 
@@ -233,7 +245,11 @@ def evaluator(physics: PhysicsConfig, seed: int):
     for the same arguments (so the driver's compiled chunks are reused).
 
     ``G`` is 53, plus one per evolved gain of ``physics.feedback``; with
-    feedback the walks run closed-loop (``walk3d.closed_loop``)."""
+    feedback the walks run closed-loop (``walk3d.closed_loop``).
+
+    ``evaluate(..., draw=d)``, ``d`` an int32 (traced), walks draw ``d`` of
+    the starts and disturbances (``physics.redraw_every``); without it (or
+    with ``redraw_every = 0``) the run's one draw, as constants."""
     if not physics.three_d:
         raise ConfigError("fitness3d.evaluator needs physics.kind = '3d'")
 
@@ -241,32 +257,41 @@ def evaluator(physics: PhysicsConfig, seed: int):
     fb = physics.feedback_config
     dists = disturbances(physics, seed)
 
-    def evaluate(genes, fparams, fconfig, osc):
+    def evaluate(genes, fparams, fconfig, osc, draw=None):
         env_cfg = env_config(fconfig)
         with jax.ensure_compile_time_eval():  # built once, outside any trace
             env = walk3d.env(env_cfg)
             cphys = walk3d.c_physics(env_cfg) if impl == "c" else None
         robot = env.robot
-        qpos_k, qvel_k = starts(physics, seed, robot)
         n, k, t = genes.shape[0], physics.starts, physics.n_steps
+        drawn = draw is not None and physics.redraw_every > 0
+        if drawn:
+            qpos_k, qvel_k = drawn_starts(physics, seed, robot, draw)
+        else:
+            qpos_k, qvel_k = starts(physics, seed, robot)
         finite_genes = jnp.all(jnp.isfinite(genes), axis=-1)
         genes = jnp.where(finite_genes[:, None], genes, 0.0)
         qpos0 = jnp.tile(jnp.asarray(qpos_k, jnp.float32), (n, 1))
         qvel0 = jnp.tile(jnp.asarray(qvel_k, jnp.float32), (n, 1))
+        # Walk i of the genome-major rows takes disturbance i % K.
+        rows, extra = (None if dists is None else dists * n), {}
+        if drawn and physics.disturbed:  # draw -> its K disturbances, on the host
+            rows = functools.partial(disturbances, physics, seed)
+            extra = {"draw": draw}
         if fb.on:
             W, mu, G = feedback_genome(genes, fb, robot, fconfig.reading)
             W, mu, G = (jnp.repeat(x, k, axis=0) for x in (W, mu, G))
-            rows = None if dists is None else dists * n  # genome-major
             obs = walk3d.closed_loop(impl, env_cfg, W, mu, G, qpos0, qvel0, t, osc,
-                                     rows)  # fmt: skip
+                                     rows, max_latency=physics.latency,
+                                     **extra)  # fmt: skip
         else:
             legs = Controller(osc=osc, reading=fconfig.reading, feet=env.feet)
             targets = legs.rollout_genes(genes, t)
             targets = jnp.repeat(targets, k, axis=0)  # [N*K, T, 12], genome-major
             if impl == "c":
-                obs = walk3d.observe_c(cphys, qpos0, qvel0, targets, dists)
+                obs = walk3d.observe_c(cphys, qpos0, qvel0, targets, rows, **extra)
             else:
-                obs = walk3d.observe_mjx(env, qpos0, qvel0, targets, dists)
+                obs = walk3d.observe_mjx(env, qpos0, qvel0, targets, rows, **extra)
         f, terms = jax.vmap(
             lambda o: score_walk(o, fparams, fconfig, physics, env_cfg, robot)
         )(obs)
@@ -278,6 +303,22 @@ def evaluator(physics: PhysicsConfig, seed: int):
         return fit.astype(jnp.float32), jnp.where(valid[:, None], terms, 0.0)
 
     return evaluate
+
+
+def drawn_starts(physics: PhysicsConfig, seed: int, robot, draw):
+    """:func:`starts` of a traced ``draw`` (float32, from a host callback)."""
+    nq, nv = robot.mj_model.nq, robot.mj_model.nv
+    k = physics.starts
+
+    def host(d):
+        q, v = starts(physics, seed, robot, walk3d.draw_of(d))
+        lead = np.shape(d)
+        return tuple(np.broadcast_to(x.astype(np.float32), lead + x.shape).copy()
+                     for x in (q, v))  # fmt: skip
+
+    shapes = (jax.ShapeDtypeStruct((k, nq), jnp.float32),
+              jax.ShapeDtypeStruct((k, nv), jnp.float32))  # fmt: skip
+    return jax.pure_callback(host, shapes, draw, vmap_method="broadcast_all")
 
 
 def feedback_genome(genes, fb: feedback.FeedbackConfig, robot, reading: str):

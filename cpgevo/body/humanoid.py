@@ -231,7 +231,7 @@ def start_joints(robot: Robot) -> np.ndarray:
 
 
 def starts(robot: Robot, n: int, joint_noise: float = 0.0, push: float = 0.0,
-           seed: int = 0, stream: str = "per_start"):  # fmt: skip
+           seed: int = 0, stream: str = "per_start", draw: int = 0):  # fmt: skip
     """The one generator of start states at rest: ``qpos[n, nq]``,
     ``qvel[n, nv]`` (float64), the ``stand`` keyframe plus ``joint_noise``
     rad of Gaussian noise on every leg and arm joint and ``push`` m/s of
@@ -241,7 +241,9 @@ def starts(robot: Robot, n: int, joint_noise: float = 0.0, push: float = 0.0,
 
     * ``"run"`` (the 3-D evaluator's K starts): one NumPy stream
       ``[START_STREAM, seed]`` draws the joint noise ``[n, joints]`` then the
-      pushes ``[n, 2]``; start 0 is the plain ``stand`` keyframe.
+      pushes ``[n, 2]``; start 0 is the plain ``stand`` keyframe. Draw
+      ``draw > 0`` of a run (``physics.redraw_every``) takes the stream
+      ``[START_STREAM, seed, draw]``.
     * ``"per_start"`` (the end-of-run check, the screening): start ``i`` from
       its own stream ``[seed, i]`` (joint noise, then its push), so a start
       does not depend on how many are drawn.
@@ -254,7 +256,7 @@ def starts(robot: Robot, n: int, joint_noise: float = 0.0, push: float = 0.0,
     qpos = np.tile(np.asarray(robot.stand_qpos, np.float64), (n, 1))
     qvel = np.zeros((n, nv))
     if stream == "run":
-        rng = np.random.default_rng([START_STREAM, seed])
+        rng = np.random.default_rng([START_STREAM, seed] + [draw] * (draw > 0))
         noise = rng.standard_normal((n, len(joints)))
         pushes = rng.standard_normal((n, 2))
         noise[0], pushes[0] = 0.0, 0.0

@@ -83,6 +83,16 @@ class PhysicsConfig:
         slope: floor slope (rad), uniform in [-slope, slope] (> 0 uphill).
         imu_noise: standard deviation of the noise on the tilt (rad) and gyro
             (rad/s) read by the feedback (closed loop only).
+        redraw_every: R, generations per block of fresh draws (beyond the
+            paper; 0, the default, keeps one draw of the K starts and their
+            disturbances for the whole run). With R > 0, block ``b``
+            (generations ``b R .. b R + R - 1``) walks every genome on draw
+            ``b`` (``fitness3d.starts`` / ``disturbances``; draw 0 is the
+            fixed run's), and the whole population is walked again on it
+            when the block begins, so the steady-state GA compares genomes on
+            the same draw (common random numbers within a block) and no
+            genome keeps a score earned on starts the others no longer face
+            (docs/evolution.md, "Fresh draws").
     """
 
     kind: str = "planar"
@@ -104,6 +114,7 @@ class PhysicsConfig:
     latency: int = 0
     slope: float = 0.0
     imu_noise: float = 0.0
+    redraw_every: int = 0
 
     def __post_init__(self):
         for name, aliases in (("kind", KIND_ALIASES), ("impl", IMPL_ALIASES)):
@@ -151,6 +162,18 @@ class PhysicsConfig:
                 f"physics.feedback_gain_max must be finite and > 0, got {g}"
             )
         self._check_disturbances()
+        r = self.redraw_every
+        if not isinstance(r, int) or isinstance(r, bool) or r < 0:
+            raise ConfigError(
+                f"physics.redraw_every must be an integer >= 0 (generations), got {r!r}"
+            )
+        if r and not self.three_d:
+            raise ConfigError('physics.redraw_every needs kind = "3d"')
+        if r and self.starts < 2:
+            raise ConfigError(
+                "physics.redraw_every needs starts >= 2: start 0 is the standing "
+                "start, the same in every draw"
+            )
 
     def _check_disturbances(self):
         limits = {"push_impulse": 20.0, "mass_range": 0.9, "friction_range": 0.9,

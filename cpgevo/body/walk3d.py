@@ -53,6 +53,13 @@ model per walk, MJX the copies' fields batched through ``vmap``,
 :func:`mjx_disturbances`), a control latency (:func:`delay_targets`) and IMU
 noise (closed loop). ``Disturbance()`` is no disturbance: such a walk takes
 the undisturbed code path, bit for bit.
+
+Fresh draws (``physics.redraw_every``): the evaluator's disturbances may
+change between evaluations without a new program. Then ``disturbances`` is
+a host function ``draw -> K disturbances`` and ``draw`` a traced int32: the
+host callbacks (MuJoCo C) look the draw's disturbances up, and MJX gets the
+draw's model fields, pushes, latencies and IMU noise as arrays from one
+``jax.pure_callback`` (:func:`drawn_arrays`).
 """
 
 from __future__ import annotations
@@ -240,6 +247,23 @@ def _as_disturbances(disturbances, b: int):
     # A batch of walks repeated (a sweep's vmap): walk i takes disturbance i % k.
     disturbances = disturbances * (b // k)
     return None if all(d.none for d in disturbances) else disturbances
+
+
+def tile_disturbances(dists, b: int) -> tuple[Disturbance, ...]:
+    """``dists`` (K dividing ``b``) repeated to ``b`` walks, walk i taking
+    number i % K; none at all gives ``b`` of :data:`NO_DISTURBANCE`."""
+    if dists is None:
+        return (NO_DISTURBANCE,) * b
+    k = len(dists)
+    if k == 0 or b % k:
+        raise ConfigError(f"{k} disturbances for {b} walks")
+    return tuple(dists) * (b // k)
+
+
+def draw_of(draw) -> int:
+    """The draw number a host callback receives (broadcast over a vmapped
+    batch: every element is the same)."""
+    return int(np.asarray(draw).reshape(-1)[0])
 
 
 @functools.lru_cache(maxsize=8)
@@ -624,28 +648,30 @@ def c_first_fall(genes, seconds: float, env_config=None, noise: float = 0.0,
     return first_fall(np.asarray(obs), qpos, cfg)
 
 
-def observe_c(cphys: CPhysics, qpos0, qvel0, targets, disturbances=None):
+def observe_c(cphys: CPhysics, qpos0, qvel0, targets, disturbances=None,
+              draw=None):  # fmt: skip
     """Open loop in MuJoCo C from inside jit: ``obs[..., T, 14]``.
     ``disturbances``: a tuple of K, walk ``i`` of the flattened batch taking
-    ``disturbances[i % K]`` (the evaluator's genome-major rows), or None."""
+    ``disturbances[i % K]`` (the evaluator's genome-major rows), or None;
+    with a traced ``draw``, a host function ``draw -> tuple of K``."""
     shape = jax.ShapeDtypeStruct(targets.shape[:-1] + (N_OBS,), jnp.float32)
     host = cphys if disturbances is None else _Disturbed(cphys, disturbances)
-    return jax.pure_callback(
-        host, shape, qpos0, qvel0, targets, vmap_method="broadcast_all"
-    )
+    args = (qpos0, qvel0, targets) + (() if draw is None else (draw,))
+    return jax.pure_callback(host, shape, *args, vmap_method="broadcast_all")
 
 
 class _Disturbed:
     """The open-loop host callback of :func:`observe_c` with disturbances."""
 
-    def __init__(self, cphys: CPhysics, disturbances: tuple[Disturbance, ...]):
-        self.cphys, self.dists = cphys, tuple(disturbances)
+    def __init__(self, cphys: CPhysics, disturbances):
+        self.cphys = cphys
+        self.dists = disturbances if callable(disturbances) else tuple(disturbances)
 
-    def __call__(self, qpos0, qvel0, targets):
+    def __call__(self, qpos0, qvel0, targets, draw=None):
         lead, t = targets.shape[:-2], targets.shape[-2]
         targets = np.reshape(targets, (-1, t, targets.shape[-1]))
-        k = len(self.dists)
-        dists = [self.dists[i % k] for i in range(len(targets))]
+        dists = self.dists(draw_of(draw)) if draw is not None else self.dists
+        dists = tile_disturbances(dists, len(targets))
         out = self.cphys.run(
             np.reshape(qpos0, (-1, qpos0.shape[-1])),
             np.reshape(qvel0, (-1, qvel0.shape[-1])),
@@ -685,16 +711,19 @@ def _c_start(cphys: CPhysics, qpos0, qvel0):
     return jax.pure_callback(host, shapes, qpos0, qvel0, vmap_method="broadcast_all")
 
 
-def _c_step(cphys: CPhysics, bits, q_leg, disturbances=None):
-    """``(bits, obs[B, 14], senses[B, 9])``: one cycle from inside jit."""
+def _c_step(cphys: CPhysics, bits, q_leg, disturbances=None, draw=None):
+    """``(bits, obs[B, 14], senses[B, 9])``: one cycle from inside jit
+    (``disturbances`` a tuple, or with a traced ``draw`` a host function
+    ``draw -> tuple``, as in :func:`observe_c`)."""
     b = bits.shape[:-1]
 
-    def host(bits, q):
+    def host(bits, q, draw=None):
         lead = bits.shape[:-1]
+        dists = disturbances if draw is None else disturbances(draw_of(draw))
         state, obs, senses = cphys.step(
             _from_bits(np.reshape(bits, (-1, bits.shape[-1]))),
             np.reshape(q, (-1, q.shape[-1])),
-            disturbances,
+            dists,
         )
         return (
             _as_bits(state).reshape(lead + (-1,)),
@@ -707,7 +736,8 @@ def _c_step(cphys: CPhysics, bits, q_leg, disturbances=None):
         jax.ShapeDtypeStruct(b + (N_OBS,), jnp.float32),
         jax.ShapeDtypeStruct(b + (N_SENSE,), jnp.float32),
     )
-    return jax.pure_callback(host, shapes, bits, q_leg, vmap_method="broadcast_all")
+    args = (bits, q_leg) + (() if draw is None else (draw,))
+    return jax.pure_callback(host, shapes, *args, vmap_method="broadcast_all")
 
 
 # -- MJX --------------------------------------------------------------------------
@@ -753,13 +783,20 @@ def _mjx_observe_one(env: humanoid.HumanoidEnv, qpos0, qvel0, targets):
     return jax.lax.scan(body, _mjx_start(env, qpos0, qvel0), targets)[1]
 
 
-def observe_mjx(env: humanoid.HumanoidEnv, qpos0, qvel0, targets, disturbances=None):
+def observe_mjx(env: humanoid.HumanoidEnv, qpos0, qvel0, targets, disturbances=None,
+                draw=None):  # fmt: skip
     """Open loop in MJX: ``obs[B, T, 14]``; ``disturbances`` as in
-    :func:`observe_c` (batched model fields and pushes, :func:`mjx_disturbances`)."""
-    dists = _as_disturbances(disturbances, targets.shape[0])
-    if dists is None:
-        return jax.vmap(functools.partial(_mjx_observe_one, env))(qpos0, qvel0, targets)
-    fields, push, lat = mjx_disturbances(env, dists)
+    :func:`observe_c` (batched model fields and pushes, :func:`mjx_disturbances`;
+    with a traced ``draw``, :func:`drawn_arrays`)."""
+    b = targets.shape[0]
+    if draw is not None:
+        fields, push, lat, _ = drawn_arrays(env, disturbances, draw, b)
+    else:
+        dists = _as_disturbances(disturbances, b)
+        if dists is None:
+            one = functools.partial(_mjx_observe_one, env)
+            return jax.vmap(one)(qpos0, qvel0, targets)
+        fields, push, lat = mjx_disturbances(env, dists)
     targets = _delay_jax(env, targets, lat)
 
     def one(qpos0, qvel0, targets, fields, push):
@@ -787,6 +824,13 @@ def mjx_disturbances(env: humanoid.HumanoidEnv, dists):
     ``(t0[B], t1[B], force[B, 3])`` (the physics steps of :func:`push_steps`,
     bounds half a step early so float32 time does not miss one) and the
     latencies ``[B]`` (int)."""
+    fields, push, lat = disturbance_arrays(env, dists)
+    fields = {f: jnp.asarray(v) for f, v in fields.items()}
+    return fields, tuple(jnp.asarray(x) for x in push), lat
+
+
+def disturbance_arrays(env: humanoid.HumanoidEnv, dists):
+    """:func:`mjx_disturbances` as NumPy arrays (float32; latencies int32)."""
     models = {}
     rows = []
     for d in dists:
@@ -795,7 +839,7 @@ def mjx_disturbances(env: humanoid.HumanoidEnv, dists):
         m = models[d.model_key]
         rows.append([np.asarray(m.opt.gravity) if f == "opt.gravity"
                      else np.asarray(getattr(m, f)) for f in MODEL_FIELDS])  # fmt: skip
-    fields = {f: jnp.asarray(np.stack([r[i] for r in rows]), jnp.float32)
+    fields = {f: np.stack([r[i] for r in rows]).astype(np.float32)
               for i, f in enumerate(MODEL_FIELDS)}  # fmt: skip
     dt = env.mj_model.opt.timestep
     t0, t1, force = [], [], []
@@ -805,14 +849,47 @@ def mjx_disturbances(env: humanoid.HumanoidEnv, dists):
         t0.append((first - 0.5) * dt if on else -1.0)
         t1.append((first + n - 0.5) * dt if on else -1.0)
         force.append(f if on else np.zeros(3))
-    push = tuple(jnp.asarray(np.asarray(x), jnp.float32) for x in (t0, t1, force))
-    lat = np.array([d.latency for d in dists])
+    push = tuple(np.asarray(x, np.float32) for x in (t0, t1, force))
+    lat = np.array([d.latency for d in dists], np.int32)
     return fields, push, lat
 
 
+def imu_noise(dists, n_steps: int) -> np.ndarray:
+    """The IMU noise ``[T, B, 5]`` (tilt [2], gyro [3]; float32) of walks
+    ``dists``, each from its own ``noise_seed``."""
+    noise = np.zeros((n_steps, len(dists), 5), np.float32)
+    for i, d in enumerate(dists):
+        if d.imu_noise > 0:
+            rng = np.random.default_rng([IMU_STREAM, d.noise_seed])
+            noise[:, i] = d.imu_noise * rng.standard_normal((n_steps, 5))
+    return noise
+
+
+def drawn_arrays(env: humanoid.HumanoidEnv, dists_of, draw, b: int,
+                 n_steps: int = 0):  # fmt: skip
+    """From inside jit, the arrays of draw ``draw`` (traced int32) of the host
+    function ``dists_of: draw -> K disturbances``, for ``b`` walks (walk i
+    taking number i % K): ``(fields, push, latency[B] int32, noise[T, B, 5])``
+    as :func:`mjx_disturbances` and :func:`imu_noise` give them, from one
+    ``jax.pure_callback``."""
+
+    def host(draw):
+        dists = tile_disturbances(dists_of(draw_of(draw)), b)
+        fields, push, lat = disturbance_arrays(env, dists)
+        out = fields, push, lat, imu_noise(dists, n_steps)
+        lead = np.shape(draw)  # a vmapped draw: the same arrays for each
+        return jax.tree.map(lambda x: np.broadcast_to(x, lead + x.shape).copy(), out)
+
+    with jax.ensure_compile_time_eval():
+        example = host(np.zeros((), np.int32))
+    shapes = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), example)
+    return jax.pure_callback(host, shapes, draw, vmap_method="broadcast_all")
+
+
 def _delay_jax(env: humanoid.HumanoidEnv, targets, lat: np.ndarray):
-    """:func:`delay_targets` of ``targets[B, T, 12]``, row b by ``lat[b]``."""
-    if not lat.any():
+    """:func:`delay_targets` of ``targets[B, T, 12]``, row b by ``lat[b]``
+    (NumPy, or traced: then always applied)."""
+    if isinstance(lat, np.ndarray) and not lat.any():
         return targets
     r = env.robot
     stand = jnp.asarray(r.stand_qpos[r.leg_qpos_adr], targets.dtype)
@@ -925,7 +1002,8 @@ def robustness(genes, seconds: float, n: int, noise: float, seed: int = 0,
 
 def closed_loop(impl: str, env_cfg: humanoid.HumanoidConfig, W, mu, G, qpos0, qvel0,
                 n_steps: int, osc: oscillator.OscillatorParams,
-                disturbances: tuple[Disturbance, ...] | None = None):  # fmt: skip
+                disturbances: tuple[Disturbance, ...] | None = None,
+                draw=None, max_latency: int = 0):  # fmt: skip
     """Walks with sensory feedback: ``obs[B, T, 14]`` (module docstring).
 
     Args:
@@ -942,11 +1020,22 @@ def closed_loop(impl: str, env_cfg: humanoid.HumanoidConfig, W, mu, G, qpos0, qv
         none. The targets lag ``latency`` cycles (the standing
         targets first), the tilt and gyro read carry ``imu_noise`` (drawn per
         walk from its ``noise_seed``: ``[T, 5]``, before the run).
+      draw: a traced int32 draw number: ``disturbances`` is then a host
+        function ``draw -> K disturbances`` (walk i taking number i % K),
+        looked up when the walks run (:func:`drawn_arrays`), whose latencies
+        are at most ``max_latency`` cycles.
     """
     with jax.ensure_compile_time_eval():  # built once, outside any trace
         e = env(env_cfg)
         cphys = c_physics(env_cfg) if impl == "c" else None
     b = W.shape[0]
+    if draw is not None:
+
+        def dists_of(d, fn=disturbances):
+            return tile_disturbances(fn(d), b)
+
+        return _disturbed_loop(impl, e, cphys, env_cfg, W, mu, G, qpos0, qvel0,
+                               n_steps, osc, dists_of, draw, max_latency)  # fmt: skip
     dists = _as_disturbances(disturbances, b)
     if dists is not None:
         return _disturbed_loop(impl, e, cphys, env_cfg, W, mu, G, qpos0, qvel0,
@@ -995,17 +1084,19 @@ def closed_loop(impl: str, env_cfg: humanoid.HumanoidConfig, W, mu, G, qpos0, qv
 
 
 def _disturbed_loop(impl: str, e: humanoid.HumanoidEnv, cphys, env_cfg, W, mu, G,
-                    qpos0, qvel0, n_steps: int, osc,
-                    dists: tuple[Disturbance, ...]):  # fmt: skip
-    """:func:`closed_loop` with a :class:`Disturbance` per walk."""
+                    qpos0, qvel0, n_steps: int, osc, dists, draw=None,
+                    max_latency: int = 0):  # fmt: skip
+    """:func:`closed_loop` with a :class:`Disturbance` per walk (``dists``
+    a tuple of B, or with a traced ``draw`` a host function of it)."""
     b = W.shape[0]
-    lat = np.array([d.latency for d in dists])
     stand = jnp.asarray(e.robot.stand_qpos[e.robot.leg_qpos_adr], jnp.float32)
-    noise = np.zeros((n_steps, b, 5), np.float32)  # tilt [2], gyro [3]
-    for i, d in enumerate(dists):
-        if d.imu_noise > 0:
-            rng = np.random.default_rng([IMU_STREAM, d.noise_seed])
-            noise[:, i] = d.imu_noise * rng.standard_normal((n_steps, 5))
+    if draw is None:
+        lat = np.array([d.latency for d in dists])
+        noise = imu_noise(dists, n_steps)  # tilt [2], gyro [3]
+        depth = int(lat.max())
+    else:
+        fields, push, lat, noise = drawn_arrays(e, dists, draw, b, n_steps)
+        depth = max_latency
 
     def cycle(W, mu, G, s, senses, eps):
         tilt = humanoid.quat_to_tilt(senses[:4]) + eps[:2]
@@ -1022,9 +1113,10 @@ def _disturbed_loop(impl: str, e: humanoid.HumanoidEnv, cphys, env_cfg, W, mu, G
         phys0, senses0 = _c_start(cphys, qpos0, qvel0)
 
         def physics(phys, q):
-            return _c_step(cphys, phys, q, dists)
+            return _c_step(cphys, phys, q, dists, draw)
     else:
-        fields, push, _ = mjx_disturbances(e, dists)
+        if draw is None:
+            fields, push, _ = mjx_disturbances(e, dists)
 
         def start_one(qp, qv):
             with jax.numpy_rank_promotion("allow"):
@@ -1042,7 +1134,7 @@ def _disturbed_loop(impl: str, e: humanoid.HumanoidEnv, cphys, env_cfg, W, mu, G
             return jax.vmap(physics_one)(phys, q, fields, push)
 
     # The targets of the last max(latency) cycles, newest first.
-    queue0 = jnp.broadcast_to(stand, (b, int(lat.max()) + 1, 12))
+    queue0 = jnp.broadcast_to(stand, (b, depth + 1, 12))
     rows, lat = jnp.arange(b), jnp.asarray(lat)
 
     def body(carry, eps):

@@ -137,11 +137,17 @@ def _check_3d(run_dir: Path, cfg, genes, fb, log) -> None:
         log(f"cpgevo: warning: the MuJoCo C check of the best failed: {err}")
 
 
-def check_run(run_dir, *, log=print, **options) -> tuple[dict, list[Path]]:
+def check_run(
+    run_dir, *, log=print, video: bool = True, video_options: dict | None = None,
+    **options,
+) -> tuple[dict, list[Path]]:  # fmt: skip
     """``cpgevo check``: a finished 3-D run's best (with its evolved feedback)
     through ``body.check.run_check`` (``options``: seconds, starts, seed,
-    quick), written into the run folder. A sweep, a planar run or a run
-    without best.json is a one-line error before anything is walked."""
+    quick), written into the run folder; then, with ``video``, the video of
+    it pushed (``body.check.push_video``, ``video_options``: seconds, size,
+    fps), which adds ``video`` or ``video_error`` to the check and
+    check.json. A sweep, a planar run or a run without best.json is a
+    one-line error before anything is walked."""
     from cpgevo.body import check
     from cpgevo.evolve.runfolder import best_file, read_config
 
@@ -163,7 +169,13 @@ def check_run(run_dir, *, log=print, **options) -> tuple[dict, list[Path]]:
         raise InputFileError(f"{best} has no genes")
     gait_genes, fb = feedback.split(genes, cfg.physics.feedback_config)
     c = check.run_check(gait_genes, cfg.fitness, fb=fb, log=log, **options)
-    return c, check.write(run_dir, c)
+    paths = check.write(run_dir, c)  # first: a failed video loses no report
+    if video:
+        log("cpgevo check: the video of the pushes")
+        check.push_video(
+            run_dir, c, gait_genes, cfg.fitness, fb=fb, **(video_options or {})
+        )
+    return c, paths
 
 
 def _figures(run_dir: Path, cfg, one: dict, snaps, log) -> None:

@@ -53,9 +53,16 @@ def __getattr__(name: str):
 
 @dataclasses.dataclass(frozen=True)
 class EvolutionConfig:
-    """SSGA settings (Table III).
+    """The search: the SSGA's settings (Table III) or an evolution strategy.
 
     Attributes:
+        strategy: ``"ssga"`` (default), the paper's SSGA of Eq. (14); or one
+            of evosax's, beyond the paper: ``"cma_es"``, ``"sep_cma_es"``,
+            ``"snes"``, ``"open_es"`` (``cpgevo.evolve.strategy``;
+            docs/evolution.md, "Evolution strategies"). A strategy asks
+            ``children`` candidates per generation (>= 2; even for
+            ``open_es``) and keeps the ``population`` best evaluated so far;
+            alpha, beta and r_max are the SSGA's only.
         population: N_ind, individuals (>= 2).
         generations: N_gen, generations of the run (>= 1); also the annealing
             horizon of Eq. (14).
@@ -73,6 +80,9 @@ class EvolutionConfig:
             children > 1, in a sweep or a 3-D run.
         speculative_batch: B, children per speculative batch (>= 1; at most
             ``run.chunk`` of them are used).
+        sigma: a strategy's initial step size, in units of each gene's range
+            (the search runs in genes normalised to [0, 1]); > 0. Not used by
+            the SSGA.
     """
 
     population: int = 5000
@@ -84,6 +94,8 @@ class EvolutionConfig:
     seed: int = 0
     speculative: bool = False
     speculative_batch: int = 16
+    strategy: str = "ssga"
+    sigma: float = 0.1
 
 
 @dataclasses.dataclass(frozen=True)
@@ -408,6 +420,7 @@ def validate(cfg: RunConfig) -> RunConfig:
         ev.speculative_batch >= 1,
         f"evolution.speculative_batch must be >= 1, got {ev.speculative_batch}",
     )
+    _validate_strategy(ev)
     _check(run.chunk >= 1, f"run.chunk must be >= 1, got {run.chunk}")
     _check(
         run.checkpoint_every >= 1 and run.checkpoint_every % run.chunk == 0,
@@ -438,6 +451,37 @@ def validate(cfg: RunConfig) -> RunConfig:
         cfg.preset in PRESETS, f"preset must be one of {PRESETS}, got {cfg.preset!r}"
     )
     return cfg
+
+
+def _validate_strategy(ev: EvolutionConfig) -> None:
+    from cpgevo.evolve import strategy
+
+    names = ("ssga", *strategy.ALGORITHMS)
+    _check(
+        ev.strategy in names,
+        f"evolution.strategy: unknown strategy {ev.strategy!r}"
+        f"{_suggest(ev.strategy, names)}; choose one of {', '.join(names)}",
+    )
+    _check(
+        isinstance(ev.sigma, int | float) and math.isfinite(ev.sigma) and ev.sigma > 0,
+        f"evolution.sigma must be a finite number > 0, got {ev.sigma!r}",
+    )
+    if ev.strategy == "ssga":
+        return
+    _check(
+        ev.children >= 2,
+        f"evolution.children must be >= 2 with strategy = {ev.strategy!r} "
+        f"(the candidates per generation), got {ev.children}",
+    )
+    _check(
+        ev.strategy != "open_es" or ev.children % 2 == 0,
+        f"evolution.children must be even with strategy = 'open_es' "
+        f"(antithetic pairs), got {ev.children}",
+    )
+    _check(
+        not ev.speculative,
+        f"evolution.speculative applies to strategy = 'ssga' only, not {ev.strategy!r}",
+    )
 
 
 def validate_fitness_params(fp, where: str) -> None:

@@ -9,7 +9,8 @@ anything is written in one place, :func:`preflight`.
 How it runs: the initial population (``genome.sample`` over the bounds) is
 evaluated in one batch and checkpointed as generation 0. Then jitted chunks of
 ``run.chunk`` generations, each a ``lax.scan`` of the pure
-``ssga.generation`` with no host round trip inside; a generation past the end
+``ssga.generation`` (with ``[evolution] strategy`` an evosax strategy's,
+``strategy.generation``) with no host round trip inside; a generation past the end
 is a no-op (``lax.cond``), so one compiled chunk serves every chunk. Between
 chunks the loop calls its hooks: the run folder's metrics and, every
 ``run.checkpoint_every`` generations, a checkpoint of the whole state
@@ -75,6 +76,7 @@ from cpgevo.evolve import (
     runfolder,
     sharding,
     ssga,
+    strategy,
 )
 from cpgevo.evolve.memory import check_memory
 from cpgevo.evolve.runfolder import CHECKPOINTS, CONFIG_FILE, METRICS_FILE, Member
@@ -111,13 +113,15 @@ class RunState:
     """The whole state of a run (a pytree; batched [S, ...] in a sweep).
 
     Attributes:
-        ga: the SSGA state (population, fitness, terms, generation, key).
+        ga: the SSGA state (population, fitness, terms, generation, key), or
+            with ``[evolution] strategy`` an evosax strategy's
+            (``strategy.ESState``: the archive in those fields, plus ``es``).
         snap_genes: float32[3, 53] best genome at each snapshot generation.
         snap_fitness: float32[3] its fitness (WORST until reached).
         snap_terms: float32[3, 6] its terms.
     """
 
-    ga: ssga.SSGAState
+    ga: ssga.SSGAState | strategy.ESState
     snap_genes: jax.Array
     snap_fitness: jax.Array
     snap_terms: jax.Array
@@ -181,6 +185,23 @@ def _ga_config(cfg: config.RunConfig) -> ssga.SSGAConfig:
     )
 
 
+def _search(cfg: config.RunConfig):
+    """``(init, generation)`` of the run's search (``[evolution] strategy``):
+    ``init(key, genes, fitness, terms) -> state`` and ``generation(state,
+    evaluate) -> (state, metrics)``, the SSGA's or an evosax strategy's."""
+    low, high = (jnp.asarray(b) for b in cfg.gene_bounds())
+    es_cfg = strategy.from_evolution(cfg.evolution)
+    if es_cfg is None:
+        ga_cfg = _ga_config(cfg)
+        return ssga.init, lambda ga, evaluate: ssga.generation(
+            ga, evaluate, ga_cfg, low, high
+        )
+    return (
+        lambda key, g, f, t: strategy.init(key, g, f, t, es_cfg, low, high),
+        lambda ga, evaluate: strategy.generation(ga, evaluate, es_cfg, low, high),
+    )
+
+
 @functools.lru_cache(maxsize=16)
 def _initial_fn(
     cfg: config.RunConfig, evaluator: Evaluator, batched: bool, seeded: bool = False
@@ -200,21 +221,14 @@ def _initial_fn(
         evaluate_all = sharding.sharded_batch(evaluate_all, mesh)
 
     def evaluate(genes, fparams):
-        if group >= n:
-            return evaluate_all(genes, fparams)
-        groups = -(-n // group)
-        padded = jnp.concatenate(
-            [genes, jnp.repeat(genes[-1:], groups * group - n, axis=0)]
-        ).reshape(groups, group, -1)
-        fit, terms = jax.lax.map(lambda g: evaluate_all(g, fparams), padded)
-        return fit.reshape(-1)[:n], terms.reshape(groups * group, -1)[:n]
+        return _grouped(lambda g: evaluate_all(g, fparams), genes, group)
 
     def init(key, fparams, genes0=None):
         key_pop, key_ga = jax.random.split(key)
         genes = genes0 if seeded else genome.sample_in(key_pop, n, *cfg.gene_bounds())
         fit, terms = evaluate(genes, fparams)
         fit = jnp.where(jnp.isfinite(fit), fit, worst).astype(jnp.float32)
-        ga = ssga.init(key_ga, genes, fit, terms)
+        ga = _search(cfg)[0](key_ga, genes, fit, terms)
         return RunState(
             ga=ga,
             snap_genes=jnp.zeros((3, genes.shape[1]), jnp.float32),
@@ -250,24 +264,62 @@ def _speculative_width(cfg: config.RunConfig, batched: bool) -> int:
     return min(ev.speculative_batch, cfg.run.chunk)
 
 
+def _redraw_every(cfg: config.RunConfig) -> int:
+    """R of a 3-D run's fresh draws (``physics.redraw_every``), 0 for none."""
+    ph = cfg.physics
+    return ph.redraw_every if ph is not None and ph.three_d else 0
+
+
+def _grouped(evaluate, genes, group: int):
+    """``evaluate`` over ``genes[N, G]`` ``group`` rows at a time (the last
+    group padded with the last genome): ``(fitness[N], terms[N, .])``."""
+    n = genes.shape[0]
+    if group >= n:
+        return evaluate(genes)
+    groups = -(-n // group)
+    padded = jnp.concatenate(
+        [genes, jnp.repeat(genes[-1:], groups * group - n, axis=0)]
+    ).reshape(groups, group, -1)
+    fit, terms = jax.lax.map(evaluate, padded)
+    return fit.reshape(-1)[:n], terms.reshape(groups * group, -1)[:n]
+
+
+def _chunk_plan(cfg: config.RunConfig, gen: int, stop: int) -> tuple[int, int, bool]:
+    """``(stop, draw, fresh)`` of the chunk that starts at generation ``gen``:
+    with fresh draws every R generations (``physics.redraw_every``) a chunk
+    ends at the next multiple of R, walks draw ``gen // R``, and begins by
+    walking the whole population again on it when ``gen`` starts a block
+    (``fresh``). A resumed run plans the same chunks from its generation."""
+    r = _redraw_every(cfg)
+    if not r:
+        return stop, 0, False
+    return min(stop, (gen // r + 1) * r), gen // r, gen > 0 and gen % r == 0
+
+
 @functools.lru_cache(maxsize=16)
 def _chunk_fn(cfg: config.RunConfig, evaluator: Evaluator, batched: bool):
-    """``chunk(state, fparams, stop) -> (state, metrics[chunk])``, jitted.
+    """``chunk(state, fparams, stop, draw, fresh) -> (state, metrics[chunk])``,
+    jitted.
 
     Generations at or past ``stop`` are no-ops with ``valid`` false, so the same
-    compiled chunk serves a final partial chunk and a resumed run. With
+    compiled chunk serves a final partial chunk and a resumed run. With fresh
+    draws (``physics.redraw_every``, :func:`_chunk_plan`) every walk of the
+    chunk is on draw ``draw``, and when ``fresh`` the population is first
+    walked again on it (``children`` genomes at a time) and its fitness and
+    terms replaced. With
     ``[evolution] speculative`` a k = 1 run (``_speculative_width``) makes and
     walks the children of the coming generations as one batch and keeps them
     while they are the sequential run's (``ssga.propose``): the same states
     and metrics, bit for bit where the fitness gives a genome the same bits in
     a batch as alone (docs/evolution.md, "Speculative k = 1").
     """
-    ga_cfg = _ga_config(cfg)
+    ga_cfg, search_step = _ga_config(cfg), _search(cfg)[1]
     low, high = (jnp.asarray(b) for b in cfg.gene_bounds())
     snaps = jnp.asarray(snapshot_generations(cfg.evolution.generations), jnp.int32)
     log_every, worst = cfg.run.log_every, fitness.WORST_FITNESS
     mesh = _chunk_mesh(cfg, batched)
     width, length = _speculative_width(cfg, batched), cfg.run.chunk
+    redraw = _redraw_every(cfg)
 
     def record(rs: RunState, ga: ssga.SSGAState, m: dict):
         """The generation just done: its snapshots and its metrics line."""
@@ -289,16 +341,26 @@ def _chunk_fn(cfg: config.RunConfig, evaluator: Evaluator, batched: bool):
         m["valid"] = jnp.ones((), bool)
         return rs, m
 
-    def chunk(rs: RunState, fparams, stop):
+    def chunk(rs: RunState, fparams, stop, draw, fresh):
+        drawn = {"draw": draw} if redraw else {}
+
         def evaluate_k(genes):
-            fit, terms = evaluator(genes, fparams, cfg.fitness, cfg.oscillator)
+            fit, terms = evaluator(genes, fparams, cfg.fitness, cfg.oscillator,
+                                   **drawn)  # fmt: skip
             return jnp.where(jnp.isfinite(fit), fit, worst), terms
 
         # The k children are split over the devices; a sweep splits its runs.
         evaluate = evaluate_k if batched else sharding.sharded_batch(evaluate_k, mesh)
+        if redraw:  # a new block: every genome walked again on its draw
+
+            def again(rs):
+                fit, terms = _grouped(evaluate, rs.ga.genes, cfg.evolution.children)
+                return rs.replace(ga=rs.ga.replace(fitness=fit, terms=terms))
+
+            rs = jax.lax.cond(fresh, again, lambda rs: rs, rs)
 
         def step(rs):
-            ga, m = ssga.generation(rs.ga, evaluate, ga_cfg, low, high)
+            ga, m = search_step(rs.ga, evaluate)
             return record(rs, ga, m)
 
         shapes = jax.eval_shape(step, rs)[1]
@@ -317,7 +379,7 @@ def _chunk_fn(cfg: config.RunConfig, evaluator: Evaluator, batched: bool):
 
     if batched:
         chunk = sharding.sharded_batch(
-            jax.vmap(chunk, in_axes=(0, 0, None)), mesh, (0, 1)
+            jax.vmap(chunk, in_axes=(0, 0, None, None, None)), mesh, (0, 1)
         )
     return jax.jit(chunk, out_shardings=sharding.replicated(mesh))
 
@@ -379,8 +441,10 @@ def _speculative_chunk(
 
 
 def state_to_tree(rs: RunState) -> dict[str, np.ndarray]:
-    """Flat host arrays of a (possibly batched) RunState; the key as key data."""
+    """Flat host arrays of a (possibly batched) RunState; the key as key data,
+    an evosax strategy's state as ``es.<name>`` arrays."""
     ga, host = rs.ga, sharding.to_host
+    es = strategy.tree(ga) if isinstance(ga, strategy.ESState) else {}
     return {
         "genes": host(ga.genes),
         "fitness": host(ga.fitness),
@@ -390,19 +454,24 @@ def state_to_tree(rs: RunState) -> dict[str, np.ndarray]:
         "snap_genes": host(rs.snap_genes),
         "snap_fitness": host(rs.snap_fitness),
         "snap_terms": host(rs.snap_terms),
+        **{k: host(v) for k, v in es.items()},
     }
 
 
 def tree_to_state(tree: dict[str, np.ndarray]) -> RunState:
+    """The RunState of ``state_to_tree``'s arrays: a ``strategy.ESState``
+    where there are ``es.<name>`` arrays, else an ``ssga.SSGAState``."""
     key_data = jnp.asarray(tree["key_data"])
     key = jax.random.wrap_key_data(key_data)
-    ga = ssga.SSGAState(
+    fields = dict(
         genes=jnp.asarray(tree["genes"]),
         fitness=jnp.asarray(tree["fitness"]),
         terms=jnp.asarray(tree["terms"]),
         generation=jnp.asarray(tree["generation"]),
         key=key,
     )
+    es = strategy.es_from_tree(tree)
+    ga = strategy.ESState(**fields, es=es) if es else ssga.SSGAState(**fields)
     return RunState(
         ga=ga,
         snap_genes=jnp.asarray(tree["snap_genes"]),
@@ -912,7 +981,9 @@ def _loop(
     # local flag, so they all leave the loop after the same chunk.
     signum = stopper.adopt()
     while gen < stop_at and signum is None:
-        rs, metrics = chunk(rs, fparams, jnp.int32(stop_at))
+        stop, draw, fresh = _chunk_plan(cfg, gen, stop_at)
+        rs, metrics = chunk(rs, fparams, jnp.int32(stop), jnp.int32(draw),
+                            jnp.bool_(fresh))  # fmt: skip
         metrics = jax.tree.map(sharding.to_host, metrics)
         tree = state_to_tree(rs)
         new_gen = int(tree["generation"].reshape(-1)[0])

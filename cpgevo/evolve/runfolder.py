@@ -41,7 +41,7 @@ import numpy as np
 import cpgevo
 from cpgevo.cpg import genome
 from cpgevo.errors import CheckpointError, ConfigError, MissingPathError
-from cpgevo.evolve import checkpoint, config, multihost, ssga
+from cpgevo.evolve import checkpoint, config, multihost, ssga, strategy
 
 CONFIG_FILE = "config.json"
 METRICS_FILE = "metrics.jsonl"
@@ -304,11 +304,15 @@ def primary_lock(run_dir: Path, setup: Callable[[], Any]):
 
 
 def state_spec(cfg: config.RunConfig, n_runs: int | None) -> dict[str, list]:
-    """Expected checkpoint shapes, so a run folder of another layout is refused."""
+    """Expected checkpoint shapes, so a run folder of another layout is refused;
+    with an evosax strategy its state's ``es.<name>`` arrays too."""
     lead = [] if n_runs is None else [n_runs]
     n, g, t = cfg.evolution.population, cfg.n_genes, len(cfg.term_names)
     key_shape = list(jax.random.key_data(jax.random.key(0)).shape)
+    es_cfg = strategy.from_evolution(cfg.evolution)
+    es = {} if es_cfg is None else strategy.spec(es_cfg, g, lead)
     return {
+        **es,
         "fitness": [lead + [n], "<f4"],
         "generation": [lead, "<i4"],
         "genes": [lead + [n, g], "<f4"],

@@ -1,0 +1,204 @@
+"""Fresh draws of the 3-D evaluation (``physics.redraw_every``, issue 21).
+
+Tiny: populations of 6, 2-3 starts, horizons of 0.3-0.5 s, MuJoCo C.
+"""
+
+import functools
+import json
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from cpgevo.body import fitness3d, humanoid, physics, walk3d
+from cpgevo.cpg import oscillator
+from cpgevo.errors import ConfigError
+from cpgevo.evolve import checkpoint, config, evolution
+from cpgevo.measure import terms as fterms
+
+
+def tiny(**phys):
+    p = {"seconds": 0.3, "starts": 2, "impl": "c", "redraw_every": 2}
+    p.update(phys)
+    return config.from_dict(
+        {
+            "preset": "quick3d",
+            "evolution": {"population": 6, "generations": 5, "children": 2, "seed": 3},
+            "run": {
+                "chunk": 3,
+                "checkpoint_every": 3,
+                "log_every": 1,
+                "figures": False,
+            },  # fmt: skip
+            "fitness": {"warmup_steps": 10},
+            "physics": p,
+        }
+    )
+
+
+def quiet(**kw):
+    return dict(progress=False, log=lambda s: None, **kw)
+
+
+@pytest.fixture(scope="module")
+def genes():
+    d = Path(__file__).parent / "fixtures"
+    return jnp.asarray(
+        np.stack([json.loads((d / f).read_text())["genes"]
+                  for f in ("walking_genome_3d.json", "walking_genome.json")]),
+        jnp.float32,
+    )  # fmt: skip
+
+
+def scores(ph, genes, draw):
+    ev = fitness3d.evaluator(ph, 0)
+    fp, fc = fterms.default_params(), fterms.default_config()
+    osc = oscillator.default_params()
+    f = jax.jit(lambda g, d: ev(g, fp, fc, osc, draw=d))
+    return np.asarray(f(genes, jnp.int32(draw))[0])
+
+
+@pytest.mark.parametrize("disturbed", [False, True])
+def test_draw_zero_is_the_fixed_runs_draw_and_others_differ(genes, disturbed):
+    """Draw 0 through the host callbacks scores bit for bit as the run's one
+    draw (constants); draw 1 draws other starts (and disturbances)."""
+    extra = {"push_impulse": 3.0, "push_window": (0.1, 0.2), "latency": 1,
+             "mass_range": 0.2} if disturbed else {}  # fmt: skip
+    ph = physics.PhysicsConfig(kind="3d", impl="c", seconds=0.5, starts=3,
+                               joint_noise=0.05, redraw_every=1, **extra)  # fmt: skip
+    fixed = physics.PhysicsConfig(**{**ph.__dict__, "redraw_every": 0})
+    plain = fitness3d.walk_metrics(np.asarray(genes), fixed)["fitness"]
+    np.testing.assert_array_equal(scores(ph, genes, 0), plain)
+    assert not np.array_equal(scores(ph, genes, 1), plain)
+    robot = walk3d.env(fitness3d.env_config(fterms.default_config())).robot
+    q0, _ = fitness3d.starts(ph, 0, robot, 0)
+    q1, _ = fitness3d.starts(ph, 0, robot, 1)
+    np.testing.assert_array_equal(q0[0], q1[0])  # start 0 stands in every draw
+    assert not np.array_equal(q0[1:], q1[1:])
+    if disturbed:
+        d0, d1 = fitness3d.disturbances(ph, 0, 0), fitness3d.disturbances(ph, 0, 1)
+        assert d0[0] == d1[0] == walk3d.NO_DISTURBANCE and d0[1:] != d1[1:]
+
+
+def test_the_starts_stream_of_draw_zero_is_unchanged():
+    robot = walk3d.env(fitness3d.env_config(fterms.default_config())).robot
+    a = humanoid.starts(robot, 4, 0.02, 0.1, 7, stream="run")
+    b = humanoid.starts(robot, 4, 0.02, 0.1, 7, stream="run", draw=0)
+    for x, y in zip(a, b, strict=True):
+        np.testing.assert_array_equal(x, y)
+
+
+def test_chunk_plan_ends_chunks_at_blocks():
+    cfg = tiny()  # R = 2, chunk 3, 5 generations
+    assert evolution._chunk_plan(cfg, 0, 5) == (2, 0, False)
+    assert evolution._chunk_plan(cfg, 2, 5) == (4, 1, True)
+    assert evolution._chunk_plan(cfg, 4, 5) == (5, 2, True)
+    fixed = tiny(redraw_every=0)
+    assert evolution._chunk_plan(fixed, 0, 5) == (5, 0, False)
+
+
+@pytest.fixture(scope="module")
+def redrawn(tmp_path_factory):
+    path = tmp_path_factory.mktemp("redraw") / "run"
+    evolution.evolve(tiny(), path, **quiet())
+    return path
+
+
+def test_a_new_block_walks_the_population_again(redrawn):
+    """At a block's start every genome is scored on the new draw: the
+    checkpoint of generation 4 holds a population whose fitness is the
+    evaluator's on draw 1 (generations 2-3), not the scores of draw 0; so
+    does the final one on draw 2."""
+    cfg = tiny()
+    ev = evolution.default_evaluator(cfg)
+    fp = evolution.fitness_params(cfg.fitness_params)
+    f = jax.jit(lambda g, d: ev(g, fp, cfg.fitness, cfg.oscillator, draw=d))
+    for step, draw in ((4, 1), (5, 2)):
+        gen, tree, _, _ = checkpoint.restore(redrawn / "checkpoints", step=step)
+        assert gen == step
+        got = np.asarray(f(jnp.asarray(tree["genes"]), jnp.int32(draw))[0])
+        np.testing.assert_array_equal(got, tree["fitness"])
+        assert not np.array_equal(
+            got, np.asarray(f(jnp.asarray(tree["genes"]), jnp.int32(0))[0])
+        )
+
+
+def test_resumed_redrawn_run_equals_uninterrupted(tmp_path, redrawn):
+    part = tmp_path / "part"
+    # Stopped at block boundaries, before their re-walk.
+    evolution.evolve(tiny(), part, until=2, **quiet())
+    evolution.resume(part, until=4, **quiet())
+    assert evolution.resume(part, **quiet()).status == "finished"
+    a = checkpoint.restore(redrawn / "checkpoints")[1]
+    b = checkpoint.restore(part / "checkpoints")[1]
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+    assert (redrawn / "metrics.jsonl").read_text() == (
+        part / "metrics.jsonl"
+    ).read_text()
+
+
+def test_redrawn_sweep_runs(tmp_path):
+    sweep = config.sweep_from_dict(
+        tiny(), {"runs": [{"name": "a"}, {"name": "fast", "desired_speed": 0.2}]}
+    )
+    r = evolution.run_sweep(sweep, tmp_path / "s", **quiet())
+    assert r.status == "finished" and len(r.best_fitness) == 2
+
+
+@pytest.mark.parametrize(
+    "values, message",
+    [
+        ({"redraw_every": -1}, "redraw_every must be an integer >= 0"),
+        ({"redraw_every": 1.5}, "redraw_every must be an integer >= 0"),
+        ({"redraw_every": 2, "starts": 1}, "needs starts >= 2"),
+        ({"redraw_every": 2, "kind": "planar"}, 'needs kind = "3d"'),
+    ],
+)
+def test_bad_redraw_is_one_line(values, message):
+    with pytest.raises(ConfigError, match=message) as e:
+        physics.PhysicsConfig(**{"kind": "3d", **values})
+    assert "\n" not in str(e.value)
+
+
+def test_drawn_disturbed_closed_loop(genes):
+    """The closed loop (MuJoCo C, a host call per cycle) takes the draw's
+    disturbances from the host: draw 0 scores as the fixed draw, bit for
+    bit, and another draw differs."""
+    ph = physics.PhysicsConfig(kind="3d", impl="c", seconds=0.3, starts=2,
+                               feedback="roll:hip_roll:0.5", push_impulse=3.0,
+                               push_window=(0.1, 0.15), latency=1, imu_noise=0.05,
+                               redraw_every=1)  # fmt: skip
+    fixed = physics.PhysicsConfig(**{**ph.__dict__, "redraw_every": 0})
+    g = genes[:1]
+    plain = fitness3d.walk_metrics(np.asarray(g), fixed)["fitness"]
+    np.testing.assert_array_equal(scores(ph, g, 0), plain)
+    assert scores(ph, g, 3)[0] != plain[0]
+
+
+@pytest.mark.slow
+def test_drawn_disturbances_in_mjx(genes):
+    """MJX takes the draw's model fields, pushes and latencies as arrays from
+    one host callback: draw 0 walks as the fixed disturbances, bit for bit
+    (one program holds both), and another draw differs."""
+    ph = physics.PhysicsConfig(kind="3d", impl="mjx", seconds=0.2, starts=2,
+                               push_impulse=3.0, push_window=(0.05, 0.1), latency=1,
+                               mass_range=0.2, redraw_every=1)  # fmt: skip
+    env = walk3d.env(fitness3d.env_config(fterms.default_config()))
+    q, v = (jnp.asarray(x, jnp.float32) for x in fitness3d.starts(ph, 0, env.robot))
+    targets = jnp.asarray(walk3d.servo_targets(env, np.asarray(genes[:1]), 20))
+    targets = jnp.repeat(targets, 2, axis=0)
+    dists_of = functools.partial(fitness3d.disturbances, ph, 0)
+
+    @jax.jit
+    def both(d):
+        fixed = walk3d.observe_mjx(env, q, v, targets, dists_of(0))
+        return fixed, walk3d.observe_mjx(env, q, v, targets, dists_of, draw=d)
+
+    fixed, drawn = both(jnp.int32(0))
+    np.testing.assert_array_equal(np.asarray(fixed), np.asarray(drawn))
+    other = np.asarray(both(jnp.int32(3))[1])
+    np.testing.assert_array_equal(other[0], np.asarray(fixed)[0])  # start 0: none
+    assert not np.array_equal(other[1], np.asarray(fixed)[1])
