@@ -28,7 +28,7 @@ setup: $(STAMP)
 run: $(STAMP)
 	@d=runs/quick-$$(date +%Y%m%d-%H%M%S); \
 	$(BIN)/cpgevo evolve --preset quick --out $$d/planar && \
-	$(BIN)/cpgevo evolve --preset quick3d --init-from $$d/planar --out $$d/3d
+	$(BIN)/cpgevo evolve --preset cma3d --init-from $$d/planar --out $$d/3d
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q

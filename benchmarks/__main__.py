@@ -202,28 +202,17 @@ def summary_table(results: dict) -> list[str]:
             f"| {row['mjx_env'] / row['c_rollout']:.3f}x |"
         )
     ev3 = results.get("evaluator3d", {})
-    for row in ev3.get("result", {}).get("rows", []):
-        out.append(
-            f"| 3-D evaluator (MuJoCo C), {row['batch']} robots "
-            f"| {row['evaluator_c']:,.0f} control steps/s "
-            f"| mujoco.rollout {row['rollout']:,.0f} "
-            f"| {row['evaluator_c'] / row['rollout']:.2f}x |"
-        )
-    for row in ev3.get("result", {}).get("rows", []):
-        if "closed_loop_c" in row:
+    rows3 = ev3.get("result", {}).get("rows", [])
+    for key, what in (
+        ("evaluator_c", "3-D evaluator (MuJoCo C)"),
+        ("closed_loop_c", "3-D evaluator, closed loop (feedback, MuJoCo C)"),
+        ("disturbed_c", "3-D evaluator, every disturbance on (MuJoCo C)"),
+    ):
+        for row in (r for r in rows3 if key in r):
             out.append(
-                f"| 3-D evaluator, closed loop (feedback, MuJoCo C), {row['batch']} "
-                f"robots | {row['closed_loop_c']:,.0f} control steps/s "
-                f"| mujoco.rollout {row['rollout']:,.0f} "
-                f"| {row['closed_loop_c'] / row['rollout']:.2f}x |"
-            )
-    for row in ev3.get("result", {}).get("rows", []):
-        if "disturbed_c" in row:
-            out.append(
-                f"| 3-D evaluator, every disturbance on (MuJoCo C), {row['batch']} "
-                f"robots | {row['disturbed_c']:,.0f} control steps/s "
-                f"| mujoco.rollout {row['rollout']:,.0f} "
-                f"| {row['disturbed_c'] / row['rollout']:.2f}x |"
+                f"| {what}, {row['batch']} robots | {row[key]:,.0f} control "
+                f"steps/s | mujoco.rollout {row['rollout']:,.0f} "
+                f"| {row[key] / row['rollout']:.2f}x |"
             )
     sc = results.get("scaling", {})
     if "result" in sc:

@@ -213,12 +213,12 @@ def _add_evolve(sub):
         "Exit codes: 0 finished, 2 user error, 130 / 143 stopped by SIGINT / "
         "SIGTERM after a checkpoint (continue with `cpgevo resume DIR`).",
         epilog="examples:\n  cpgevo evolve --preset quick --out runs/q\n"
-        "  cpgevo evolve --preset quick3d --init-from runs/q --out runs/q3d\n"
+        "  cpgevo evolve --preset cma3d --init-from runs/q --out runs/q3d\n"
         "  cpgevo evolve --config experiments/evolve_structure.toml --out runs/s1",
     )
     p.add_argument(
         "--preset",
-        choices=("paper", "quick", "fast", "quick3d"),
+        choices=("paper", "quick", "fast", "quick3d", "cma3d"),
         default=None,
         help="starting settings (default: the config file's preset, else quick)",
     )
@@ -384,6 +384,12 @@ def _add_sweep(sub):
         "--out", metavar="DIR", help="sweep folder (default: runs/sweep-<file stem>)"
     )
     _add_physics(p)
+    p.add_argument(
+        "--init-from",
+        metavar="RUN_DIR",
+        help="seed every run's population with the best genomes of RUN_DIR's "
+        "newest checkpoint, e.g. a planar run seeding a 3-D sweep (default: random)",
+    )
     _add_devices(p)
     _add_distributed(p)
     _add_progress(p)
@@ -401,7 +407,9 @@ def _cmd_sweep(args):
         },
     )
     out = args.out or os.path.join("runs", f"sweep-{Path(args.config).stem}")
-    result = evolution.run_sweep(sweep, out, progress=not args.no_progress, log=_log)
+    result = evolution.run_sweep(
+        sweep, out, progress=not args.no_progress, init_from=args.init_from, log=_log
+    )
     if result.status == "finished" and multihost.is_primary():
         print(artifacts.describe(out))
     return result.exit_code

@@ -222,6 +222,12 @@ def test_cli_print_config(capsys):
     assert data["evolution"]["seed"] == 5 and data["evolution"]["population"] == 5000
 
 
+@pytest.mark.parametrize("name", config.PRESETS)
+def test_cli_takes_every_preset(capsys, name):
+    assert cli.main(["evolve", "--preset", name, "--print-config"]) == 0
+    assert tomllib.loads(capsys.readouterr().out)["preset"] == name
+
+
 @pytest.mark.parametrize("flag", ["3d", "mjx"])
 def test_cli_physics_names_the_robot_and_keeps_the_old_name(capsys, flag):
     """``--physics 3d`` asks for the 3-D robot; ``mjx``, the old spelling,

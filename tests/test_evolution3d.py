@@ -177,11 +177,20 @@ def test_3d_chunk_compiles_once(tmp_path, run3d, planar_run):
     assert chunk._cache_size() == before
 
 
-def test_3d_sweep(tmp_path):
+def test_3d_sweep(tmp_path, planar_run):
+    """A 3-D sweep seeded from a planar run (every run from the same
+    genomes, recorded in config.json)."""
     sweep = config.sweep_from_dict(
         tiny3d(), {"runs": [{"name": "a"}, {"name": "fast", "desired_speed": 0.2}]}
     )
-    evolution.run_sweep(sweep, tmp_path / "s", **quiet())
+    evolution.run_sweep(sweep, tmp_path / "s", init_from=planar_run, **quiet())
+    record = json.loads((tmp_path / "s" / "config.json").read_text())
+    assert record["init_from"]["path"] == str(planar_run.resolve())
+    src = checkpoint.restore(planar_run / "checkpoints")[1]
+    best6 = src["genes"][np.argsort(src["fitness"], kind="stable")[:6]]
+    gen0 = checkpoint.restore(tmp_path / "s" / "checkpoints", step=0)[1]["genes"]
+    for member in gen0:
+        np.testing.assert_array_equal(member, best6)
     for name in ("a", "fast"):
         best = json.loads((tmp_path / "s" / "runs" / name / "best.json").read_text())
         assert set(best["terms"]) == set(physics.TERM_NAMES)
@@ -293,6 +302,11 @@ def test_a_3d_run_from_before_disturbances_resumes_the_same(tmp_path, run3d):
 def test_presets_and_experiment_configs_load():
     q3 = config.preset("quick3d")
     assert q3.physics.three_d and q3.term_names == physics.TERM_NAMES
+    c3 = config.preset("cma3d")  # make run's 3-D stage
+    assert c3.physics.three_d and c3.physics.redraw_every == 10
+    assert c3.evolution.strategy == "cma_es" and q3.evolution.strategy == "ssga"
+    root = Path(__file__).resolve().parents[1] / "experiments"
+    assert config.load(root / "robust_3d.toml").physics.disturbed
     for name in ("paper", "quick", "fast"):
         assert not config.preset(name).physics.three_d
     root = Path(__file__).resolve().parents[1] / "experiments"

@@ -63,7 +63,6 @@ import numpy as np
 from cpgevo.body import feedback, fitness3d, humanoid, walk3d
 from cpgevo.body.walk3d import Disturbance
 from cpgevo.cpg import genome, oscillator
-from cpgevo.cpg.controller import Controller
 from cpgevo.errors import CpgevoError
 from cpgevo.measure import terms as fterms
 
@@ -464,12 +463,7 @@ def _feedback_cycle(genes, cfg: humanoid.HumanoidConfig, fb):
 
     @jax.jit
     def cycle(s, senses):
-        tilt = humanoid.quat_to_tilt(senses[:4])
-        u = G @ feedback.signals(tilt, senses[4:7], senses[7:9])
-        legs = Controller(osc=osc.replace(tonic=osc.tonic + u),
-                          reading=cfg.reading, feet=e.feet)  # fmt: skip
-        s, _, q = legs.step(W, mu, s)
-        return s, q
+        return walk3d.feedback_step(osc, cfg.reading, e.feet, W, mu, G, s, senses)
 
     return cycle, oscillator.default_state()
 

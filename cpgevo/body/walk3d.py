@@ -1000,6 +1000,21 @@ def robustness(genes, seconds: float, n: int, noise: float, seed: int = 0,
 # -- the closed loop ------------------------------------------------------------
 
 
+def feedback_step(osc, reading: str, feet, W, mu, G, s, senses, eps=None):
+    """One control cycle of the oscillator with feedback: ``(state, q[12])``.
+
+    The tonic input adds ``G[12, 5] @ feedback.signals`` of the trunk's tilt
+    and gyro and the soles' heights (``senses[9]``, read after the previous
+    cycle), ``eps[5]`` of IMU noise added to the tilt and gyro read."""
+    tilt, gyro = humanoid.quat_to_tilt(senses[:4]), senses[4:7]
+    if eps is not None:
+        tilt, gyro = tilt + eps[:2], gyro + eps[2:]
+    u = G @ feedback.signals(tilt, gyro, senses[7:9])
+    legs = Controller(osc=osc.replace(tonic=osc.tonic + u), reading=reading, feet=feet)
+    s, _, q = legs.step(W, mu, s)
+    return s, q
+
+
 def closed_loop(impl: str, env_cfg: humanoid.HumanoidConfig, W, mu, G, qpos0, qvel0,
                 n_steps: int, osc: oscillator.OscillatorParams,
                 disturbances: tuple[Disturbance, ...] | None = None,
@@ -1041,13 +1056,7 @@ def closed_loop(impl: str, env_cfg: humanoid.HumanoidConfig, W, mu, G, qpos0, qv
         return _disturbed_loop(impl, e, cphys, env_cfg, W, mu, G, qpos0, qvel0,
                                n_steps, osc, dists)  # fmt: skip
 
-    def cycle(W, mu, G, s, senses):
-        tilt = humanoid.quat_to_tilt(senses[:4])
-        u = G @ feedback.signals(tilt, senses[4:7], senses[7:9])
-        legs = Controller(osc=osc.replace(tonic=osc.tonic + u),
-                          reading=env_cfg.reading, feet=e.feet)  # fmt: skip
-        s, _, q = legs.step(W, mu, s)
-        return s, q
+    cycle = functools.partial(feedback_step, osc, env_cfg.reading, e.feet)
 
     osc0 = jax.tree.map(
         lambda x: jnp.broadcast_to(x, (b,) + jnp.shape(x)), oscillator.default_state()
@@ -1098,13 +1107,7 @@ def _disturbed_loop(impl: str, e: humanoid.HumanoidEnv, cphys, env_cfg, W, mu, G
         fields, push, lat, noise = drawn_arrays(e, dists, draw, b, n_steps)
         depth = max_latency
 
-    def cycle(W, mu, G, s, senses, eps):
-        tilt = humanoid.quat_to_tilt(senses[:4]) + eps[:2]
-        u = G @ feedback.signals(tilt, senses[4:7] + eps[2:], senses[7:9])
-        legs = Controller(osc=osc.replace(tonic=osc.tonic + u),
-                          reading=env_cfg.reading, feet=e.feet)  # fmt: skip
-        s, _, q = legs.step(W, mu, s)
-        return s, q
+    cycle = functools.partial(feedback_step, osc, env_cfg.reading, e.feet)
 
     osc0 = jax.tree.map(
         lambda x: jnp.broadcast_to(x, (b,) + jnp.shape(x)), oscillator.default_state()

@@ -37,7 +37,7 @@ from typing import Any
 
 from cpgevo.errors import ConfigError, InputFileError, MissingPathError
 
-PRESETS = ("paper", "quick", "fast", "quick3d")
+PRESETS = ("paper", "quick", "fast", "quick3d", "cma3d")
 N_TERMS = 6  # cpgevo.planar.fitness.TERM_NAMES: Eq. (13)'s five and the ZMP term
 
 
@@ -278,6 +278,24 @@ def _preset_overrides(name: str) -> dict[str, dict[str, Any]]:
             "run": {"checkpoint_every": 10, "chunk": 5, "log_every": 1},
             "fitness_params": stable,
             "physics": {"kind": "3d", "seconds": 8.0, "starts": 8},
+        }
+    if name == "cma3d":
+        # Beyond the paper: `make run`'s 3-D stage (docs/results.md, "Gaits
+        # that keep walking"): CMA-ES (evosax) from the planar run's best,
+        # fresh draws of the 6 perturbed starts every 10 generations, 12 s
+        # walks (gaits evolved on 8 s drifted and fell after 8-20 s).
+        return {
+            "evolution": {
+                "population": 32,
+                "generations": 50,
+                "children": 16,
+                "strategy": "cma_es",
+                "sigma": 0.1,
+            },
+            "run": {"checkpoint_every": 10, "chunk": 5, "log_every": 1},
+            "fitness_params": stable,
+            "physics": {"kind": "3d", "seconds": 12.0, "starts": 6,
+                        "redraw_every": 10},  # fmt: skip
         }
     raise ConfigError(
         f"preset: unknown preset {name!r}{_suggest(name, PRESETS)}; "

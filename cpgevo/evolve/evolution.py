@@ -239,7 +239,9 @@ def _initial_fn(
     # The state comes out replicated (whole on every device and process).
     out = sharding.replicated(mesh)
     if batched:
-        init = sharding.sharded_batch(jax.vmap(init), mesh, (0, 1))
+        init = sharding.sharded_batch(
+            jax.vmap(init), mesh, (0, 1, 2) if seeded else (0, 1)
+        )
     if not seeded:
         return jax.jit(lambda key, fparams: init(key, fparams), out_shardings=out)
     return jax.jit(init, out_shardings=out)
@@ -662,20 +664,27 @@ def run_sweep(
     progress_fn: ProgressFn | None = None,
     until: int | None = None,
     evaluator: Evaluator | None = None,
+    init_from: str | os.PathLike | None = None,
     log: Callable[[str], None] = print,
 ) -> RunResult:
     """Start a sweep: S runs that differ in fitness params, as one vmapped batch;
-    the arguments are those of ``evolve``."""
+    the arguments are those of ``evolve`` (``init_from`` seeds every run's
+    population with the same genomes)."""
     out_dir = Path(out_dir)
-    record = runfolder.config_record(
-        "sweep", sweep.base, {"runs": [runfolder.sweep_run_dict(r) for r in sweep.runs]}
-    )
-    preflight(
+    runs = {"runs": [runfolder.sweep_run_dict(r) for r in sweep.runs]}
+    record = runfolder.config_record("sweep", sweep.base, runs)
+    seed_genes, seed_record = preflight(
         sweep.base,
         sweep=sweep,
         new_dir=out_dir,
         same=("sweep configs", [record["config"], record["runs"]]),
+        init_from=init_from,
+        log=log,
     )
+    if seed_record is not None:
+        record = runfolder.config_record(
+            "sweep", sweep.base, {**runs, "init_from": seed_record}
+        )
 
     def setup():
         runfolder.prepare_new(out_dir)  # again: another process may have started it
@@ -695,6 +704,7 @@ def run_sweep(
             until=until,
             evaluator=evaluator,
             log=log,
+            seed_genes=seed_genes,
         )
 
 
@@ -809,7 +819,7 @@ def resume(
         else:
             members = [Member(None, run_dir, new)]
         seed_genes = None
-        if restored is None and sweep is None:  # killed before generation 0
+        if restored is None:  # killed before generation 0
             src = runfolder.read_record(run_dir).get("init_from")
             if src:  # seeded again, from the same source
                 seed_genes, _ = runfolder.seed_population(
@@ -952,7 +962,10 @@ def _loop(
         init_mesh = sharding.make_mesh(cfg.run.devices)
         args = (keys, fparams)
         if seed_genes is not None:
-            args += (jnp.asarray(seed_genes, jnp.float32),)
+            genes0 = jnp.asarray(seed_genes, jnp.float32)
+            if batched:  # every run of the sweep from the same genomes
+                genes0 = jnp.broadcast_to(genes0, (len(members), *genes0.shape))
+            args += (genes0,)
         rs = _initial_fn(cfg, evaluator, batched, seed_genes is not None)(
             *sharding.put_on(args, init_mesh)
         )
