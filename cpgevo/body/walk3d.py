@@ -239,13 +239,9 @@ def _as_disturbances(disturbances, b: int):
     if disturbances is None:
         return None
     if isinstance(disturbances, Disturbance):
-        disturbances = (disturbances,) * b
-    disturbances = tuple(disturbances)
-    k = len(disturbances)
-    if k == 0 or b % k:
-        raise ConfigError(f"{k} disturbances for {b} walks")
+        disturbances = (disturbances,)
     # A batch of walks repeated (a sweep's vmap): walk i takes disturbance i % k.
-    disturbances = disturbances * (b // k)
+    disturbances = tile_disturbances(tuple(disturbances), b)
     return None if all(d.none for d in disturbances) else disturbances
 
 

@@ -671,8 +671,8 @@ def run_sweep(
     the arguments are those of ``evolve`` (``init_from`` seeds every run's
     population with the same genomes)."""
     out_dir = Path(out_dir)
-    runs = {"runs": [runfolder.sweep_run_dict(r) for r in sweep.runs]}
-    record = runfolder.config_record("sweep", sweep.base, runs)
+    runs = [runfolder.sweep_run_dict(r) for r in sweep.runs]
+    record = runfolder.config_record("sweep", sweep.base, {"runs": runs})
     seed_genes, seed_record = preflight(
         sweep.base,
         sweep=sweep,
@@ -682,9 +682,7 @@ def run_sweep(
         log=log,
     )
     if seed_record is not None:
-        record = runfolder.config_record(
-            "sweep", sweep.base, {**runs, "init_from": seed_record}
-        )
+        record["init_from"] = seed_record
 
     def setup():
         runfolder.prepare_new(out_dir)  # again: another process may have started it
