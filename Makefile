@@ -30,8 +30,11 @@ run: $(STAMP)
 	$(BIN)/cpgevo evolve --preset quick --out $$d/planar && \
 	$(BIN)/cpgevo evolve --preset cma3d --init-from $$d/planar --out $$d/3d
 
+# Two pytest-xdist workers, a test file each at a time (its module-scoped
+# compiled fixtures stay in one process); TEST_WORKERS=0 runs in one process.
+TEST_WORKERS ?= 2
 test: $(STAMP)
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadfile
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

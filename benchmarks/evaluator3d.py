@@ -15,7 +15,10 @@ warm-up:
 * ``closed loop C``: the evaluator with sensory feedback
   (``physics.feedback``, an evolved roll gain): the closed loop of
   ``cpgevo.body.walk3d``, one host call per control step (MuJoCo C stepped a
-  cycle at a time, its float64 state in and out of JAX as raw bits);
+  cycle at a time, its float64 state in and out of JAX as raw bits); its
+  ratio is the median of per-pair ratios, each timed call of the closed loop
+  right after one of ``mujoco.rollout`` (on shared cores the load moves
+  between columns; a pair sees the same);
 * ``evaluator MJX``: the evaluator with ``impl = "mjx"`` (MJX, float32),
   the GPU path, fewer repeats;
 * ``disturbed``: the C evaluator with every ``[physics]`` disturbance on
@@ -25,13 +28,17 @@ warm-up:
   is the nominal walk); even batches only.
 
 Compile times are lower + compile of the jitted evaluator. Prints markdown.
+``--closed-only``: the baseline and the closed loop alone (the other columns
+``-``).
 
-Run: ``python -m benchmarks.evaluator3d [--batches 1 16 64 256] [--steps 100]``.
+Run: ``python -m benchmarks.evaluator3d [--batches 1 16 64 256] [--steps 100]
+[--closed-only]``.
 """
 
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import time
 from pathlib import Path
@@ -54,7 +61,8 @@ ROOT = Path(__file__).resolve().parents[1]
 FIXTURE = ROOT / "tests" / "fixtures" / "walking_genome_3d.json"
 
 
-def measure(batches=(1, 16, 64, 256), n_steps=100, repeats=3, mjx=True) -> dict:
+def measure(batches=(1, 16, 64, 256), n_steps=100, repeats=3, mjx=True,
+            closed_only=False) -> dict:  # fmt: skip
     genes = np.asarray(json.loads(FIXTURE.read_text())["genes"], np.float32)
     fc = fitness.default_config()
     ec = fitness3d.env_config(fc)
@@ -77,7 +85,8 @@ def measure(batches=(1, 16, 64, 256), n_steps=100, repeats=3, mjx=True) -> dict:
         row["rollout"] = b * n_steps / t
         # The evaluator, C physics.
         g = jnp.asarray(np.tile(genes, (b, 1)))
-        for impl in ("c", "mjx") if mjx else ("c",):
+        impls = () if closed_only else ("c", "mjx") if mjx else ("c",)
+        for impl in impls:
             ph = physics.PhysicsConfig(kind="3d", impl=impl, seconds=seconds, starts=1)
             ev = fitness3d.evaluator(ph, 0)
             fn = jax.jit(lambda x, ev=ev: ev(x, params, fc_short, osc))
@@ -98,9 +107,10 @@ def measure(batches=(1, 16, 64, 256), n_steps=100, repeats=3, mjx=True) -> dict:
         compiled = fn.lower(gf).compile()
         row["compile_closed_s"] = time.perf_counter() - t0
         jax.block_until_ready(compiled(gf))
-        t = _median(lambda c=compiled: c(gf), repeats)  # noqa: B023
-        row["closed_loop_c"] = b * n_steps / t
-        if b % 2 == 0:  # K = 2 starts of b / 2 genomes, every disturbance on
+        base = functools.partial(cphys.rollout, q0, v0, ctrl)
+        t, ratio = _paired(base, functools.partial(compiled, gf), repeats)
+        row["closed_loop_c"], row["closed_paired"] = b * n_steps / t, ratio
+        if b % 2 == 0 and not closed_only:  # K = 2 starts of b / 2 genomes
             ph = physics.PhysicsConfig(
                 kind="3d", impl="c", seconds=seconds, starts=2, push_impulse=2.0,
                 push_window=(0.1, max(0.1, seconds - 0.2)), mass_range=0.2,
@@ -119,9 +129,29 @@ def measure(batches=(1, 16, 64, 256), n_steps=100, repeats=3, mjx=True) -> dict:
     return {"rows": rows}
 
 
+def _paired(base, fn, repeats: int) -> tuple[float, float]:
+    """``fn``'s median time over ``repeats`` calls, each right after a call
+    of ``base``, and the median of the pairs' ``base`` time / ``fn`` time."""
+    times, ratios = [], []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(base())
+        t1 = time.perf_counter()
+        jax.block_until_ready(fn())
+        times.append(time.perf_counter() - t1)
+        ratios.append((t1 - t0) / times[-1])
+    return float(np.median(times)), float(np.median(ratios))
+
+
 def markdown(result: dict) -> str:
     rows = result["rows"]
     mjx = "evaluator_mjx" in rows[0]
+
+    def rate(r, key):  # a column and its ratio to the baseline, "-" if not run
+        if key not in r:
+            return " - | - |"
+        return f" {r[key]:,.0f} | {r[key] / r['rollout']:.2f} |"
+
     lines = [
         "3-D evaluator (cpgevo.body.fitness3d), a walking gait (the 3-D fixture), "
         f"{rows[0]['steps']} control steps, {rows[0]['threads']} threads. Control "
@@ -140,18 +170,14 @@ def markdown(result: dict) -> str:
     ]
     for r in rows:
         base = r["rollout"]
-        line = (
-            f"| {r['batch']} | {base:,.0f} | {r['evaluator_c']:,.0f} | "
-            f"{r['evaluator_c'] / base:.2f} | {r['closed_loop_c']:,.0f} | "
-            f"{r['closed_loop_c'] / base:.2f} |"
-        )
-        if "disturbed_c" in r:
-            line += f" {r['disturbed_c']:,.0f} | {r['disturbed_c'] / base:.2f} |"
-        else:
-            line += " - | - |"
+        line = f"| {r['batch']} | {base:,.0f} |" + rate(r, "evaluator_c")
+        closed = rate(r, "closed_loop_c")
+        if "closed_paired" in r:  # the paired ratio (measure)
+            closed = f" {r['closed_loop_c']:,.0f} | {r['closed_paired']:.2f} |"
+        line += closed + rate(r, "disturbed_c")
         if mjx:
             line += f" {r['evaluator_mjx']:,.0f} | {r['evaluator_mjx'] / base:.3f} |"
-        line += f" {r['compile_c_s']:.1f} |"
+        line += f" {r['compile_c_s']:.1f} |" if "compile_c_s" in r else " - |"
         if mjx:
             line += f" {r['compile_mjx_s']:.1f} |"
         lines.append(line)
@@ -164,8 +190,11 @@ def main(argv=None) -> str:
     p.add_argument("--steps", type=int, default=100)
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--no-mjx", action="store_true")
+    p.add_argument("--closed-only", action="store_true",
+                   help="only mujoco.rollout and the closed loop")  # fmt: skip
     args = p.parse_args(argv)
-    r = measure(tuple(args.batches), args.steps, args.repeats, not args.no_mjx)
+    r = measure(tuple(args.batches), args.steps, args.repeats, not args.no_mjx,
+                args.closed_only)  # fmt: skip
     text = markdown(r)
     print(text)
     print("RESULT " + json.dumps({"result": r, "markdown": text}))

@@ -97,6 +97,12 @@ def _add_render(sub):
     p.add_argument(
         "--model", help="MJCF file (default cpgevo/model/assets/humanoid.xml)"
     )
+    p.add_argument(
+        "--joint-map",
+        metavar="FILE.toml",
+        help="the model's joint map, for a rollout of a mapped robot (default: "
+        "<model>.joints.toml beside it, if there is one)",
+    )
     p.add_argument("--robot", type=int, default=0, help="robot index (default 0)")
     p.add_argument("--out", help="video path (default: beside the rollout, .mp4)")
     p.add_argument("--fps", type=int, default=30, help="frames per second (30)")
@@ -112,7 +118,11 @@ def _cmd_render(args):
     for name in ("fps", "width", "height"):
         if getattr(args, name) <= 0:
             raise ConfigError(f"--{name} must be positive")
-    model = args.model or robot.DEFAULT_PATH
+    from cpgevo.model import jointmap
+
+    model = Path(args.model) if args.model else robot.DEFAULT_PATH
+    if args.joint_map or jointmap.map_path_for(model).is_file():
+        model = robot.load_robot(model, args.joint_map).mj_model  # the walked model
     path = Path(args.rollout)
     out = Path(args.out) if args.out else path.with_suffix(".mp4")
     written = render.render_rollout(
@@ -239,6 +249,7 @@ def _add_evolve(sub):
         "--children", type=int, help="evolution.children, k (default: preset)"
     )
     _add_physics(p)
+    _add_robot(p)
     p.add_argument(
         "--init-from",
         metavar="RUN_DIR",
@@ -253,6 +264,34 @@ def _add_evolve(sub):
     _add_devices(p)
     _add_distributed(p)
     _add_progress(p)
+
+
+def _add_robot(p):
+    g = p.add_argument_group("the robot (beyond the paper; docs/robots.md)")
+    g.add_argument(
+        "--model",
+        metavar="FILE.xml",
+        help="fitness.model: the MJCF biped to walk (default: the config's, else "
+        "cpgevo/model/assets/humanoid.xml)",
+    )
+    g.add_argument(
+        "--joint-map",
+        metavar="FILE.toml",
+        help="fitness.joint_map: how the model's joints, feet, IMU and standing "
+        "pose map onto cpgevo's (default: <model>.joints.toml beside it, else "
+        "none needed)",
+    )
+
+
+def _robot_overrides(args) -> dict:
+    """``--model`` / ``--joint-map`` as config overrides, absolute paths (a
+    run resumes on its robot from any folder)."""
+    out = {}
+    for flag, key in (("model", "fitness.model"), ("joint_map", "fitness.joint_map")):
+        value = getattr(args, flag, None)
+        if value:
+            out[key] = str(Path(value).expanduser().resolve())
+    return out
 
 
 def _add_physics(p):
@@ -292,6 +331,7 @@ def _evolve_config(args):
             "run.devices": args.devices,
             "physics.kind": args.physics,
             "physics.feedback": args.feedback,
+            **_robot_overrides(args),
         },
     )
 
@@ -384,6 +424,7 @@ def _add_sweep(sub):
         "--out", metavar="DIR", help="sweep folder (default: runs/sweep-<file stem>)"
     )
     _add_physics(p)
+    _add_robot(p)
     p.add_argument(
         "--init-from",
         metavar="RUN_DIR",
@@ -404,6 +445,7 @@ def _cmd_sweep(args):
             "run.devices": args.devices,
             "physics.kind": args.physics,
             "physics.feedback": args.feedback,
+            **_robot_overrides(args),
         },
     )
     out = args.out or os.path.join("runs", f"sweep-{Path(args.config).stem}")
@@ -454,6 +496,7 @@ def _add_walk(sub):
         "--out", default="runs/walk", help="folder for the figures (default runs/walk)"
     )
     _add_reading(p)
+    _add_robot(p)
 
 
 def _add_reading(p):
@@ -476,7 +519,8 @@ def _cmd_walk(args):
     from cpgevo.plots.gait import plot_fig6, plot_oscillator
 
     genes = load_genes_file(args.genes) if args.genes else genome.paper_genome()
-    rep = fitness.walk_report(genes, args.reading)
+    robot_cfg = {k.split(".")[1]: v for k, v in _robot_overrides(args).items()}
+    rep = fitness.walk_report(genes, args.reading, **robot_cfg)
     out = Path(args.out)
     name = args.genes or "paper Table IV"
     fig6 = plot_fig6(rep.trace, out / "fig6_walk.png", title=f"walking pattern: {name}")
@@ -555,6 +599,7 @@ def _add_balance(sub):
         help="joint noise (rad) of each start and reset (default: 0)",
     )
     p.add_argument("--no-video", action="store_true", help="do not render a video")
+    _add_robot(p)
 
 
 def _cmd_balance(args):
@@ -572,7 +617,11 @@ def _cmd_balance(args):
     fb = feedback.parse(args.feedback)
     outputs = tuple(o.strip() for o in args.learner_outputs.split(",") if o.strip())
     bcfg = balance.default_config().replace(outputs=outputs)
-    env_cfg = humanoid.default_config().replace(feedback=fb, init_noise=args.init_noise)
+    env_cfg = humanoid.default_config().replace(
+        feedback=fb, init_noise=args.init_noise,
+        model_path=_robot_overrides(args).get("fitness.model"),
+        joint_map=_robot_overrides(args).get("fitness.joint_map"),
+    )  # fmt: skip
     summary = balance_run.run_balance(
         args.out,
         genes=args.genes,
@@ -720,6 +769,7 @@ def _add_screen(sub):
     )
     p.add_argument("--batch", type=int, default=32, help="MJX batch size (32)")
     p.add_argument("--out", default="runs/screen", help="output folder")
+    _add_robot(p)
     _add_reading(p)
 
 
@@ -735,7 +785,10 @@ def _cmd_screen(args):
         seconds=args.seconds,
         batch=args.batch,
         physics=tuple(p.strip() for p in args.physics.split(",") if p.strip()),
-        fitness_config=fitness.FitnessConfig(reading=args.reading),
+        fitness_config=fitness.FitnessConfig(
+            reading=args.reading,
+            **{k.split(".")[1]: v for k, v in _robot_overrides(args).items()},
+        ),
     )
     screen.check_sources(args.run, args.genes)
     cands = screen.collect_candidates(
@@ -785,6 +838,7 @@ def _add_check(sub):
         "--no-video", dest="video", action="store_false",
         help="skip push.mp4 (about 30 s of software rendering on 2 cores)",
     )  # fmt: skip
+    _add_robot(p)
 
 
 def _cmd_check(args):
@@ -800,6 +854,7 @@ def _cmd_check(args):
     c, paths = artifacts.check_run(
         args.dir, seconds=args.seconds, starts=args.starts, seed=args.seed,
         quick=args.quick, log=_log, video=args.video,
+        **{k.split(".")[1]: v for k, v in _robot_overrides(args).items()},
     )  # fmt: skip
     print(check.summary(c))
     print(f"check: {c['wall_s']:.0f} s; " + ", ".join(str(p) for p in paths))

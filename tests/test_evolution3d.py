@@ -307,11 +307,13 @@ def test_presets_and_experiment_configs_load():
     assert c3.evolution.strategy == "cma_es" and q3.evolution.strategy == "ssga"
     root = Path(__file__).resolve().parents[1] / "experiments"
     assert config.load(root / "robust_3d.toml").physics.disturbed
+    fast = config.load(root / "robust_fast.toml")
+    assert fast.physics.disturbed and fast.physics.progress_weight == 1.0
     for name in ("paper", "quick", "fast"):
         assert not config.preset(name).physics.three_d
     root = Path(__file__).resolve().parents[1] / "experiments"
     for path in sorted(root.glob("*.toml")):
-        if "sweep" in path.read_text():
+        if "[[sweep.runs]]" in path.read_text():
             config.load_sweep(path)
         else:
             config.load(path)

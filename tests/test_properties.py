@@ -240,7 +240,14 @@ positive = st.floats(1e-6, 1e3, allow_nan=False, allow_infinity=False)
 
 @st.composite
 def valid_config(draw):
-    population = draw(st.integers(2, 10**6))
+    preset = draw(st.sampled_from(config.PRESETS))
+    physics = config.preset(preset).physics
+    # A 3-D preset's walk must outlast the warm-up (config checks it).
+    three_d = physics is not None and physics.three_d
+    warmup_max = physics.n_steps - 1 if three_d else 10**3
+    # An evolution strategy (cma3d) asks for >= 2 candidates a generation.
+    least = 1 if config.preset(preset).evolution.strategy == "ssga" else 2
+    population = draw(st.integers(least + 1, 10**6))
     chunk = draw(st.integers(1, 1000))
     w_low, w_high = sorted(draw(st.lists(finite, min_size=2, max_size=2, unique=True)))
     g_low, g_high = sorted(draw(st.lists(finite, min_size=2, max_size=2, unique=True)))
@@ -248,7 +255,7 @@ def valid_config(draw):
         "evolution": {
             "population": population,
             "generations": draw(st.integers(1, 10**7)),
-            "children": draw(st.integers(1, population - 1)),
+            "children": draw(st.integers(least, population - 1)),
             "alpha": draw(non_negative),
             "beta": draw(non_negative),
             "r_max": draw(st.floats(0, 1)),
@@ -269,7 +276,7 @@ def valid_config(draw):
         },
         "fitness": {
             "n_steps": draw(st.integers(1, 10**4)),
-            "warmup_steps": draw(st.integers(0, 10**3)),
+            "warmup_steps": draw(st.integers(0, min(10**3, warmup_max))),
             "speed_filter_s": draw(non_negative),
             "reading": draw(st.sampled_from(sorted(gait.READINGS))),
             "foot_clearance": draw(st.floats(0, 0.02)),
@@ -297,7 +304,7 @@ def valid_config(draw):
         },
     }
     # Any subset of sections and keys: the rest comes from the preset.
-    data = {"preset": draw(st.sampled_from(config.PRESETS))}
+    data = {"preset": preset}
     for name, values in sections.items():
         if draw(st.booleans()) or name in ("evolution", "run"):
             data[name] = values

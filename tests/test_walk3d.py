@@ -298,6 +298,28 @@ def test_closed_loop_disturbed_is_the_open_loop_disturbed(ec, genes3d):
     np.testing.assert_allclose(closed, opened, atol=2e-5)
 
 
+def test_disturbed_c_steps_are_one_rollout(ec, walk_targets):
+    """Stepped a cycle at a time, walks with a disturbance each (a push, a
+    heavier trunk on a slope, none) walk the open loop's rollout bit for bit
+    (one mujoco.batch call per cycle: a model per walk, the push set before
+    each physics step of the pushed walk alone); the same batch then steps
+    undisturbed walks as the plain rollout does."""
+    cp = walk3d.c_physics(ec)
+    qpos, qvel = _starts(ec, 3)
+    targets = np.concatenate([walk_targets, walk_targets[:1]])[:, :30]
+    dists = (walk3d.Disturbance(push=1.0, push_angle=2.0, push_start=0.05),
+             walk3d.Disturbance(mass_scale=1.2, slope=0.05),
+             walk3d.Disturbance())  # fmt: skip
+    for d in (dists, None):
+        ref = cp.run(qpos, qvel, targets, d)
+        state, _ = cp.start(qpos, qvel)
+        obs = []
+        for t in range(targets.shape[1]):
+            state, o, _ = cp.step(state, targets[:, t], d)
+            obs.append(o)
+        np.testing.assert_array_equal(np.stack(obs, axis=1), ref)
+
+
 def test_bad_disturbances_are_config_errors():
     from cpgevo.errors import ConfigError
 

@@ -371,7 +371,7 @@ def run_balance(
     feedback.check_finite(
         ecfg.feedback,
         W,
-        load_robot(ecfg.model_path),
+        load_robot(ecfg.model_path, ecfg.joint_map),
         ecfg.reading,
         oscillator.default_params(),
     )
@@ -427,7 +427,7 @@ def run_balance(
     # The summary first: a video that fails (or is interrupted) loses nothing.
     _write_summary(out, summary)
     if video:
-        model = ecfg.model_path
+        model = load_robot(ecfg.model_path, ecfg.joint_map).mj_model
         summary.update(
             _video(tr["qpos"][0], out, model, video_size, video_seconds, video_fps)
         )

@@ -216,8 +216,9 @@ def screen(candidates, settings: ScreenSettings, out_dir=None, log=None) -> dict
     f_stable, _ = fitness_2d(genes, fitness.STABLE_WEIGHTS, cfg)
     fwd_2d = walker2d.forward_distance(genes, cfg)
     env_config = humanoid.default_config().replace(
-        reading=cfg.reading, foot_clearance=cfg.foot_clearance
-    )
+        reading=cfg.reading, foot_clearance=cfg.foot_clearance,
+        model_path=cfg.model or None, joint_map=cfg.joint_map or None,
+    )  # fmt: skip
     results, wall = {}, {}
     if "mjx" in settings.physics:
         log(f"MJX: {len(genes)} genomes x {settings.seconds:g} s")

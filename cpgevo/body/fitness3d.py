@@ -90,8 +90,10 @@ SUPPORT_SWITCH_HEIGHT = 0.003  # m: support passes when its sole rises this much
 def env_config(fitness_config: fterms.FitnessConfig) -> humanoid.HumanoidConfig:
     """The humanoid settings of a 3-D evaluation: the project's physics options
     (``humanoid.default_config``), the run's joint reading and crossing rule,
-    no reset (a walk ends at its first fall)."""
+    no reset (a walk ends at its first fall), the run's robot."""
     return humanoid.default_config().replace(
+        model_path=fitness_config.model or None,
+        joint_map=fitness_config.joint_map or None,
         reading=fitness_config.reading,
         foot_clearance=fitness_config.foot_clearance,
         reset_on_fall=False,

@@ -68,6 +68,8 @@ class HumanoidConfig:
 
     Attributes:
       model_path: MJCF file, ``None`` for ``cpgevo/model/assets/humanoid.xml``.
+      joint_map: its joint map (``cpgevo.model.jointmap``), ``None`` for the
+        model's own ``<model>.joints.toml`` or the identity map.
       timestep: physics step in s; ``0.01 / timestep`` must be an integer
         (the number of substeps per 0.01 s control cycle, Table II).
       solver: constraint solver; only ``"cg"`` (module docstring).
@@ -91,6 +93,7 @@ class HumanoidConfig:
     """
 
     model_path: str | None = None
+    joint_map: str | None = None
     timestep: float = 0.005
     solver: str = "cg"
     iterations: int = 10
@@ -310,7 +313,9 @@ class HumanoidEnv:
         self.osc_params = (
             oscillator.default_params() if osc_params is None else osc_params
         )
-        self.robot = load_robot(self.config.model_path) if robot is None else robot
+        if robot is None:
+            robot = load_robot(self.config.model_path, self.config.joint_map)
+        self.robot = robot
         self.mj_model = self.make_mj_model(self.config, self.robot)
         self.mjx_model = _uncommitted(mjx.put_model(self.mj_model, impl="jax"))
         self.feet = foot_geometry(self.robot, self.config.foot_clearance)
@@ -344,7 +349,7 @@ class HumanoidEnv:
         added for the 3-D fitness (``cpgevo.body.walk3d``): the two foot boxes'
         positions and the trunk subtree's CoM, after the robot's own sensors
         (whose addresses stay). Sensors do not change the physics."""
-        spec = mujoco.MjSpec.from_file(str(robot.path))
+        spec = robot.spec()
         m0 = robot.mj_model
         for gid in robot.foot_geoms:
             s = spec.add_sensor()

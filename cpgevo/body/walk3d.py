@@ -40,7 +40,10 @@ MuJoCo C's state crosses JAX between cycles as the raw bits of its float64
 integration state (``mjSTATE_INTEGRATION``: time, qpos, qvel, act, the
 solver's warm start, controls, ...) viewed as ``uint32``: nothing is rounded,
 so stepping cycle by cycle gives ``mujoco.rollout``'s walk bit for bit
-(tested). One host call per cycle costs speed (docs/benchmarks.md).
+(tested). A cycle is one host call, in which one ``mujoco.batch.Batch`` call
+steps the whole batch on C threads (each row loaded into an MjData and saved
+back: the bits in JAX stay the walks); the host call per cycle still costs
+speed (docs/benchmarks.md).
 
 Disturbances (beyond the paper; :class:`Disturbance`, one per walk): a push
 on the trunk during the walk (a constant horizontal force ``impulse /
@@ -69,12 +72,12 @@ import dataclasses
 import functools
 import os
 import threading
-from concurrent.futures import ThreadPoolExecutor
 
 import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
+from mujoco import batch as mj_batch
 from mujoco import mjx
 from mujoco import rollout as mj_rollout
 
@@ -298,7 +301,8 @@ class CPhysics:
         self.threads = n_threads() if threads is None else threads
         self._datas = [mujoco.MjData(self.model) for _ in range(self.threads)]
         self._pool = None
-        self._steppers = None
+        self._steppers = {}  # batch size -> _Stepper (the closed loop's batch)
+        self._plans = {}  # (disturbances, B) -> step's models and pushes
         self._lock = threading.Lock()
         r, m = env.robot, self.model
         self._spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
@@ -470,54 +474,95 @@ class CPhysics:
     def step(self, state, q_leg, disturbances=None):
         """One control cycle of leg targets ``q_leg[B, 12]`` (arms at 0) from
         integration states ``state[B, n]``: ``(state, obs[B, 14], senses[B, 9])``.
-        The batch is split over :attr:`threads` threads (MuJoCo releases
-        Python's lock while it steps). ``disturbances`` (one per walk, or
-        None): each walk's model copy, and its push set in ``xfrc_applied``
-        before every physics step (the steps of :meth:`rollout`'s push); the
-        latency and IMU noise are the caller's (:func:`closed_loop`)."""
-        state = np.array(state, np.float64)  # a copy: the caller's stays
+
+        One ``mujoco.batch.Batch`` call steps the whole batch in C on
+        :attr:`threads` threads: it loads each walk's row into an MjData,
+        steps, and saves the row back, bit for bit the loop of ``mj_setState``
+        / ``mj_step`` / ``mj_getState`` (tested), so the rows in JAX stay the
+        walks. ``disturbances`` (one per walk, or None): each walk's model
+        copy, and its push set in ``xfrc_applied`` before every physics step
+        (the steps of :meth:`rollout`'s push); the latency and IMU noise are
+        the caller's (:func:`closed_loop`)."""
         b = len(state)
         m, n_sub = self.model, self.env.config.n_substeps
-        ctrl = np.zeros((b, m.nu))
-        ctrl[:, self.env.robot.leg_actuator] = q_leg
-        state[:, self._ctrl_adr : self._ctrl_adr + m.nu] = ctrl
-        sens = np.empty((b, m.nsensordata))
-        spec = self._int_spec
-        dists = _as_disturbances(disturbances, b)
-        root = int(self.env.robot.root_body)
+        if b == 0:  # no walk (a mujoco.batch holds at least one)
+            empty = np.zeros((0, N_OBS + N_SENSE), np.float32)
+            return np.zeros((0, self.n_int_state)), empty[:, :N_OBS], empty[:, N_OBS:]
+        with self._lock:  # one call at a time on a batch and its rows
+            st = self._stepper(b)
+            models, pushes = self._plan(disturbances, b)
+            if st.models is not models:
+                st.batch.set_models(models)
+                st.models = models
+            st.batch.state[:] = state
+            st.ctrl[:] = 0.0
+            st.ctrl[:, self.env.robot.leg_actuator] = q_leg
+            if pushes is None:
+                st.batch.step(nstep=n_sub)
+            else:
+                rows, first, last, force = pushes
+                root = int(self.env.robot.root_body)
+                for _ in range(n_sub):
+                    k = np.round(st.time[rows] / m.opt.timestep)
+                    on = (first <= k) & (k < last)
+                    st.xfrc[rows, root, :3] = np.where(on[:, None], force, 0.0)
+                    st.batch.step(nstep=1)
+            state, nq = st.batch.state.copy(), m.nq
+            qpos, qvel = state[:, 1 : 1 + nq], state[:, 1 + nq : 1 + nq + m.nv]
+            obs = self._observe(qpos, qvel, st.sensordata).astype(np.float32)
+            return state, obs, self._senses(st.sensordata)
 
-        def work(j):
-            d = self._datas[j]
-            for i in range(j, b, self.threads):
-                if dists is None:
-                    mujoco.mj_setState(m, d, state[i], spec)
-                    mujoco.mj_step(m, d, n_sub)
-                    mujoco.mj_getState(m, d, state[i], spec)
-                    sens[i] = d.sensordata
-                    continue
-                mi, di = self.model_for(dists[i]), dists[i]
-                mujoco.mj_setState(mi, d, state[i], spec)
-                if di.push > 0:
-                    first, n, force = push_steps(di, m.opt.timestep)
-                    for _ in range(n_sub):
-                        k = int(round(d.time / m.opt.timestep))
-                        d.xfrc_applied[root, :3] = (
-                            force if first <= k < first + n else 0
-                        )
-                        mujoco.mj_step(mi, d)
-                else:
-                    mujoco.mj_step(mi, d, n_sub)
-                mujoco.mj_getState(mi, d, state[i], spec)
-                sens[i] = d.sensordata
+    def _stepper(self, b: int) -> _Stepper:
+        """The batch of ``b`` walks that :meth:`step` runs (one per size,
+        kept; the rows are overwritten at every call)."""
+        if b not in self._steppers:
+            if len(self._steppers) >= 8:
+                self._steppers.pop(next(iter(self._steppers)))
+            self._steppers[b] = _Stepper(mj_batch.Batch(self.model, b, self.threads))
+        return self._steppers[b]
 
-        with self._lock:
-            if self._steppers is None:
-                self._steppers = ThreadPoolExecutor(self.threads)
-            list(self._steppers.map(work, range(min(self.threads, b))))
-        nq = m.nq
-        qpos, qvel = state[:, 1 : 1 + nq], state[:, 1 + nq : 1 + nq + m.nv]
-        obs = self._observe(qpos, qvel, sens).astype(np.float32)
-        return state, obs, self._senses(sens)
+    def _plan(self, disturbances, b: int):
+        """``(models, pushes)`` of :meth:`step`'s walks: a model per walk
+        (None: all the one model) and the pushed walks ``(rows, first, last,
+        force[., 3])`` (None: no push), kept per set of disturbances."""
+        if disturbances is None:
+            return None, None
+        if not isinstance(disturbances, (Disturbance, tuple)):
+            disturbances = tuple(disturbances)  # a list: hashable as a key
+        key = (disturbances, b)
+        if key not in self._plans:
+            if len(self._plans) >= 64:
+                self._plans.pop(next(iter(self._plans)))
+            dists = _as_disturbances(disturbances, b)
+            models = pushes = None
+            if dists is not None:
+                models = tuple(self.model_for(d) for d in dists)
+                if all(mi is self.model for mi in models):
+                    models = None
+                rows = [i for i, d in enumerate(dists) if d.push > 0]
+                if rows:
+                    dt = self.model.opt.timestep
+                    steps = [push_steps(dists[i], dt) for i in rows]
+                    first = np.array([p[0] for p in steps])
+                    last = first + np.array([p[1] for p in steps])
+                    force = np.stack([p[2] for p in steps])
+                    pushes = np.array(rows), first, last, force
+            self._plans[key] = models, pushes
+        return self._plans[key]
+
+
+@dataclasses.dataclass
+class _Stepper:
+    """A ``mujoco.batch.Batch`` of :meth:`CPhysics.step` and views of its
+    rows and outputs."""
+
+    batch: mj_batch.Batch
+    models: tuple | None = None  # what set_models last gave it
+
+    def __post_init__(self):
+        bt = self.batch
+        self.ctrl, self.time = bt.bind("ctrl"), bt.bind("time")
+        self.xfrc, self.sensordata = bt.bind("xfrc_applied"), bt.bind("sensordata")
 
 
 @functools.lru_cache(maxsize=8)

@@ -14,6 +14,7 @@ its members. A figure that cannot be drawn is a warning, never a lost run.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 from pathlib import Path
 from typing import Any
@@ -74,6 +75,7 @@ def write_results(
             "W": np.asarray(W).tolist(),
             "mu": np.asarray(mu).tolist(),
             **_feedback_record(fb, m.cfg.physics.n_feedback_genes),
+            "robot": robot_record(m.cfg.fitness),
             "snapshots": [
                 {
                     "generation": int(g),
@@ -93,6 +95,18 @@ def write_results(
         )
     if sweep is not None:
         _write_summary(run_dir, sweep, summary, names, log)
+
+
+def robot_record(fconfig) -> dict:
+    """Which robot a gait is for (best.json's ``robot``): the model file and
+    its joint map as the run named them (``""``: the package's robot, the
+    model's own map)."""
+    return {"model": fconfig.model, "joint_map": fconfig.joint_map}
+
+
+def fconfig_label(fconfig) -> str:
+    """The robot of a fitness config in words."""
+    return fconfig.robot.label
 
 
 def describe_check(c: dict) -> str:
@@ -139,7 +153,7 @@ def _check_3d(run_dir: Path, cfg, genes, fb, log) -> None:
 
 def check_run(
     run_dir, *, log=print, video: bool = True, video_options: dict | None = None,
-    **options,
+    model: str | None = None, joint_map: str | None = None, **options,
 ) -> tuple[dict, list[Path]]:  # fmt: skip
     """``cpgevo check``: a finished 3-D run's best (with its evolved feedback)
     through ``body.check.run_check`` (``options``: seconds, starts, seed,
@@ -168,12 +182,24 @@ def check_run(
     if not isinstance(genes, list):
         raise InputFileError(f"{best} has no genes")
     gait_genes, fb = feedback.split(genes, cfg.physics.feedback_config)
-    c = check.run_check(gait_genes, cfg.fitness, fb=fb, log=log, **options)
+    fconfig = cfg.fitness
+    if model is not None or joint_map is not None:
+        fconfig = dataclasses.replace(
+            fconfig, model=model or fconfig.model, joint_map=joint_map or ""
+        )
+        ours = (cfg.fitness.model, cfg.fitness.joint_map)
+        if (fconfig.model, fconfig.joint_map) != ours:
+            log(
+                "cpgevo check: note: the gait was evolved for "
+                f"{fconfig_label(cfg.fitness)}; walking it on {fconfig_label(fconfig)}"
+            )
+    c = check.run_check(gait_genes, fconfig, fb=fb, log=log, **options)
+    c["robot"] = robot_record(fconfig)
     paths = check.write(run_dir, c)  # first: a failed video loses no report
     if video:
         log("cpgevo check: the video of the pushes")
         check.push_video(
-            run_dir, c, gait_genes, cfg.fitness, fb=fb, **(video_options or {})
+            run_dir, c, gait_genes, fconfig, fb=fb, **(video_options or {})
         )
     return c, paths
 

@@ -455,6 +455,8 @@ def validate(cfg: RunConfig) -> RunConfig:
         f"run.devices must be >= 1, or 0 for every device, got {run.devices}",
     )
     validate_fitness_params(cfg.fitness_params, "fitness_params")
+    if cfg.fitness.model or cfg.fitness.joint_map:
+        cfg.fitness.robot  # noqa: B018  (the model and its map load: one line if not)
     _validate_oscillator(cfg.oscillator)  # FitnessConfig checks itself when built
     _validate_clearance(cfg.fitness)
     ph = cfg.physics
@@ -609,9 +611,21 @@ def read_toml(path: str | Path) -> dict[str, Any]:
         raise InputFileError(f"{path}: not a text file ({err})") from None
 
 
+def _robot_paths(data: dict[str, Any], path: str | Path) -> dict[str, Any]:
+    """``[fitness] model`` / ``joint_map`` relative to the TOML file's folder,
+    made absolute (a run resumes on its robot from any folder)."""
+    fit = data.get("fitness")
+    if isinstance(fit, Mapping):
+        for key in ("model", "joint_map"):
+            value = fit.get(key)
+            if isinstance(value, str) and value:
+                fit[key] = str((Path(path).parent / Path(value).expanduser()).resolve())
+    return data
+
+
 def load(path: str | Path, preset_name: str | None = None) -> RunConfig:
     """A RunConfig from a TOML file (``preset_name`` overrides the file's)."""
-    data = read_toml(path)
+    data = _robot_paths(read_toml(path), path)
     data.pop("sweep", None)
     if preset_name is not None:
         data["preset"] = preset_name
@@ -623,7 +637,7 @@ def load(path: str | Path, preset_name: str | None = None) -> RunConfig:
 
 def load_sweep(path: str | Path) -> SweepConfig:
     """A SweepConfig from a TOML file with ``[[sweep.runs]]`` tables."""
-    data = read_toml(path)
+    data = _robot_paths(read_toml(path), path)
     sweep = data.pop("sweep", None)
     try:
         base = from_dict(data)

@@ -67,7 +67,7 @@ from tqdm import tqdm
 from cpgevo.body import physics
 from cpgevo.cpg import genome
 from cpgevo.cpg.oscillator import OscillatorParams
-from cpgevo.errors import CheckpointError, ConfigError
+from cpgevo.errors import CheckpointError, ConfigError, CpgevoError
 from cpgevo.evolve import (
     artifacts,
     checkpoint,
@@ -591,9 +591,25 @@ def preflight(
             log=log if multihost.is_primary() else None,
         )
         multihost.check_same("seed populations", seed_record)
+        if multihost.is_primary():
+            _note_other_robot(Path(init_from), cfg, log)
     if new_dir is not None:
         multihost.on_primary(runfolder.prepare_new, new_dir)
     return seed_genes, seed_record
+
+
+def _note_other_robot(src: Path, cfg: config.RunConfig, log) -> None:
+    """One line when ``--init-from`` seeds from a run on another robot."""
+    try:
+        src_fit = runfolder.read_config(src)[1].fitness
+        ours = (cfg.fitness.model, cfg.fitness.joint_map)
+        if (src_fit.model, src_fit.joint_map) != ours:
+            log(
+                f"note: --init-from {src} evolved on {src_fit.robot.label}; "
+                f"this run walks {cfg.fitness.robot.label}"
+            )
+    except CpgevoError:  # the source's robot is gone: its genes still seed
+        log(f"note: --init-from {src}: its robot could not be read")
 
 
 def evolve(

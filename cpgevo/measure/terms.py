@@ -25,7 +25,7 @@ import numpy as np
 from cpgevo.cpg import gait, oscillator
 from cpgevo.errors import ConfigError
 from cpgevo.measure.zmp import DOUBLE_SUPPORT_HEIGHT, ZMP_FILTER_HZ
-from cpgevo.model.robot import MIN_SOLE_GAP
+from cpgevo.model.robot import MIN_SOLE_GAP, Robot, load_robot
 
 DT = oscillator.CONTROL_PERIOD_S
 
@@ -62,6 +62,8 @@ class WalkSettings:
     foot_clearance: float = MIN_SOLE_GAP
     zmp_filter_hz: float = ZMP_FILTER_HZ
     double_support_height: float = DOUBLE_SUPPORT_HEIGHT
+    model: str = ""
+    joint_map: str = ""
 
     def __post_init__(self):
         check_settings(self.reading, self.foot_clearance, self.zmp_filter_hz,
@@ -128,6 +130,9 @@ class FitnessConfig:
         the raw speed.
       reading, foot_clearance, zmp_filter_hz, double_support_height: the
         walk settings (``walker2d.WalkSettings``, which documents them).
+      model, joint_map: the robot walked (beyond the paper): an MJCF file and
+        its joint map (``cpgevo.model.jointmap``, docs/robots.md); ``""`` for
+        the package's robot, and for the model's own map (or none).
     """
 
     n_steps: int = 500
@@ -137,6 +142,8 @@ class FitnessConfig:
     foot_clearance: float = MIN_SOLE_GAP
     zmp_filter_hz: float = ZMP_FILTER_HZ
     double_support_height: float = DOUBLE_SUPPORT_HEIGHT
+    model: str = ""
+    joint_map: str = ""
 
     def __post_init__(self):
         for name in ("n_steps", "warmup_steps"):
@@ -157,6 +164,11 @@ class FitnessConfig:
             self.walk  # noqa: B018  (validates the walk settings)
         except ConfigError as err:
             raise ConfigError(f"fitness.{err}") from None
+
+    @property
+    def robot(self) -> Robot:
+        """The robot walked (``robot.load_robot`` of ``model``, ``joint_map``)."""
+        return load_robot(self.model or None, self.joint_map or None)
 
     @property
     def walk(self) -> WalkSettings:

@@ -39,6 +39,8 @@ import numpy as np
 
 from cpgevo.cpg.gait import ARM_JOINT_NAMES, LEG_JOINT_NAMES, FootGeometry, with_min_gap
 from cpgevo.errors import InputFileError, MissingPathError
+from cpgevo.model import jointmap
+from cpgevo.model.jointmap import JointMap
 
 _EXTRACTED = contextlib.ExitStack()  # assets of a zipped install, extracted once
 atexit.register(_EXTRACTED.close)
@@ -58,11 +60,10 @@ def asset_path(name: str) -> Path:
 
 DEFAULT_PATH = asset_path("humanoid.xml")
 
-# docs/conventions.md: the axes of the joints named in gait.py.
-_YAW, _ROLL, _PITCH = (0.0, 0.0, 1.0), (1.0, 0.0, 0.0), (0.0, -1.0, 0.0)
-# One leg's axes (both legs use the same ones), then the arms'.
-LEG_JOINT_AXES = (_YAW, _ROLL, _PITCH, _PITCH, _PITCH, _ROLL)
-ARM_JOINT_AXES = (_PITCH, _ROLL, _PITCH, _ROLL)
+# docs/conventions.md: the axes of the joints named in gait.py, one leg's
+# (both legs use the same ones), then the arms' (defined with the joint map).
+LEG_JOINT_AXES = jointmap.LEG_JOINT_AXES
+ARM_JOINT_AXES = jointmap.ARM_JOINT_AXES
 
 _HALF_PI, _QUARTER_PI = np.pi / 2, np.pi / 4
 # Section II limits per leg joint (hip yaw is always 0, Eq. 6's theta_6); the
@@ -119,6 +120,8 @@ class Robot:
         IMU's gyro (3, rad/s), accelerometer (3, m/s^2) and frame
         quaternion (4, w x y z).
       stand_qpos: ``[nq]`` qpos of the ``stand`` keyframe.
+      joint_map: the :class:`~cpgevo.model.jointmap.JointMap` that made the
+        model canonical (the identity map for a model that already is).
     """
 
     path: Path
@@ -151,15 +154,28 @@ class Robot:
     accel_adr: int
     quat_adr: int
     stand_qpos: np.ndarray
+    joint_map: JointMap = JointMap()
+
+    def spec(self) -> mujoco.MjSpec:
+        """A fresh ``mujoco.MjSpec`` of the (canonical) model, to extend."""
+        return jointmap.canonical_spec(self.path, self.joint_map)
+
+    @property
+    def label(self) -> str:
+        """The model file and its map, as run records name the robot."""
+        jm = self.joint_map.path
+        return f"{self.path}" + (f" (joint map {jm})" if jm is not None else "")
 
 
 def _bad(path: Path, what: str) -> InputFileError:
     return InputFileError(f"robot model {path}: {what}")
 
 
-def _compile(path: Path) -> mujoco.MjModel:
+def _compile(path: Path, jmap: JointMap) -> mujoco.MjModel:
     if not path.is_file():
         raise MissingPathError(f"robot model not found: {path}")
+    if not jmap.identity:
+        return jointmap.canonical_spec(path, jmap).compile()
     try:
         return mujoco.MjModel.from_xml_path(str(path))
     except ValueError as err:  # mujoco reports parse and compile errors so
@@ -213,11 +229,12 @@ def _sensor(m: mujoco.MjModel, path: Path, kind, site: int) -> int:
     return int(m.sensor_adr[hits[0]])
 
 
-def _foot(m: mujoco.MjModel, path: Path, body: int) -> int:
+def _foot(m: mujoco.MjModel, path: Path, body: int, name: str | None = None) -> int:
     geoms = [
         g
         for g in range(m.ngeom)
         if m.geom_bodyid[g] == body and (m.geom_contype[g] or m.geom_conaffinity[g])
+        and (name is None or m.geom(g).name == name)
     ]
     if len(geoms) != 1 or m.geom_type[geoms[0]] != mujoco.mjtGeom.mjGEOM_BOX:
         raise _bad(path, "each ankle roll body needs exactly one colliding box")
@@ -226,8 +243,11 @@ def _foot(m: mujoco.MjModel, path: Path, body: int) -> int:
     return geoms[0]
 
 
-def _check_collisions(m: mujoco.MjModel, path: Path, feet, floor: int) -> None:
-    """Only foot-floor pairs may collide (MJX cost grows with contact pairs)."""
+def _check_collisions(m: mujoco.MjModel, path: Path, feet, floor: int,
+                      only_feet: bool = True) -> None:  # fmt: skip
+    """Only foot-floor pairs may collide (MJX cost grows with contact pairs),
+    unless the joint map keeps the model's own contacts (``only_feet`` false:
+    then the feet must still collide with the floor)."""
     for a in range(m.ngeom):
         for b in range(a + 1, m.ngeom):
             if m.geom_bodyid[a] == m.geom_bodyid[b]:
@@ -236,14 +256,15 @@ def _check_collisions(m: mujoco.MjModel, path: Path, feet, floor: int) -> None:
                 m.geom_contype[b] & m.geom_conaffinity[a]
             )
             allowed = {a, b} in ({feet[0], floor}, {feet[1], floor})
-            if collide and not allowed:
+            if collide and not allowed and only_feet:
                 ga, gb = m.geom(a).name or a, m.geom(b).name or b
                 raise _bad(path, f"geoms {ga} and {gb} collide; only feet-floor may")
             if allowed and not collide:
                 raise _bad(path, "a foot does not collide with the floor")
 
 
-def _extract(m: mujoco.MjModel, path: Path) -> Robot:
+def _extract(m: mujoco.MjModel, path: Path, jmap: JointMap | None = None) -> Robot:
+    jmap = JointMap() if jmap is None else jmap
     if m.nq < 7 or m.jnt_type[0] != mujoco.mjtJoint.mjJNT_FREE:
         raise _bad(path, "the first joint must be the root's free joint")
     root = int(m.jnt_bodyid[0])
@@ -288,8 +309,13 @@ def _extract(m: mujoco.MjModel, path: Path) -> Robot:
     floor = [g for g in range(m.ngeom) if m.geom_type[g] == mujoco.mjtGeom.mjGEOM_PLANE]
     if len(floor) != 1 or m.geom_bodyid[floor[0]] != 0:
         raise _bad(path, "the model needs exactly one floor plane in the worldbody")
-    feet = [_foot(m, path, leg_body[side, 5]) for side in range(2)]
-    _check_collisions(m, path, feet, floor[0])
+    only_feet = jmap.collisions == "feet"
+    names = jointmap.SOLE_NAMES if jmap.sole_half_size is not None else jmap.foot_geoms
+    feet = [
+        _foot(m, path, leg_body[side, 5], None if names is None else names[side])
+        for side in range(2)
+    ]
+    _check_collisions(m, path, feet, floor[0], only_feet)
     half = m.geom_size[feet]
     if not np.allclose(half[0], half[1]):
         raise _bad(path, "the two foot boxes differ in size")
@@ -368,30 +394,49 @@ def _extract(m: mujoco.MjModel, path: Path) -> Robot:
         accel_adr=_sensor(m, path, sens.mjSENS_ACCELEROMETER, imu),
         quat_adr=_sensor(m, path, sens.mjSENS_FRAMEQUAT, imu),
         stand_qpos=m.key_qpos[key].copy(),
+        joint_map=jmap,
     )
 
 
 @functools.lru_cache(maxsize=8)
-def _load_cached(path: Path) -> Robot:
-    return _extract(_compile(path), path)
+def _load_cached(path: Path, jmap: JointMap) -> Robot:
+    robot = _extract(_compile(path, jmap), path, jmap)
+    foot_geometry(robot, 0.0)  # the crossing rule's assumptions, checked here
+    return robot
 
 
-def load_robot(path: str | Path | None = None) -> Robot:
+def joint_map_for(path: str | Path | None = None,
+                  joint_map: str | Path | None = None) -> JointMap:  # fmt: skip
+    """The map a model is read with: ``joint_map`` if given, else the model's
+    own ``<model>.joints.toml`` beside it, else the identity map."""
+    path = DEFAULT_PATH if not path else Path(path).expanduser().resolve()
+    if joint_map:
+        return jointmap.read(joint_map)
+    own = jointmap.map_path_for(path)
+    return jointmap.read(own) if own.is_file() else JointMap()
+
+
+def load_robot(path: str | Path | None = None,
+               joint_map: str | Path | None = None) -> Robot:  # fmt: skip
     """Reads, validates and caches the robot model.
 
     Args:
-      path: an MJCF file; ``None`` for :data:`DEFAULT_PATH`
+      path: an MJCF file; ``None`` (or ``""``) for :data:`DEFAULT_PATH`
         (``cpgevo/model/assets/humanoid.xml``).
+      joint_map: its joint map (``cpgevo.model.jointmap``, docs/robots.md);
+        ``None`` (or ``""``) for the model's own ``<model>.joints.toml``, or
+        the identity map where there is none.
 
     Returns:
-      The :class:`Robot`; the same object for the same resolved path.
+      The :class:`Robot`; the same object for the same resolved path and map.
 
     Raises:
-      MissingPathError: the file does not exist.
-      InputFileError: the file does not compile, or breaks docs/conventions.md.
+      MissingPathError: the file or the map does not exist.
+      InputFileError: the file does not compile, the map does not fit it, or
+        the mapped model breaks docs/conventions.md (one line).
     """
-    path = DEFAULT_PATH if path is None else Path(path).expanduser().resolve()
-    return _load_cached(path)
+    resolved = DEFAULT_PATH if not path else Path(path).expanduser().resolve()
+    return _load_cached(resolved, joint_map_for(resolved, joint_map))
 
 
 # The smallest lateral gap between the soles' rectangles that the crossing rule

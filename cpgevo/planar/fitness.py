@@ -124,7 +124,7 @@ def score_trajectory(qs, params=None, config=None, robot=None) -> FitnessResult:
     total = config.warmup_steps + config.n_steps
     if qs.shape != (total, 12):
         raise ConfigError(f"qs must have shape [{total}, 12], got {qs.shape}")
-    geom = walker2d.geometry(robot)
+    geom = walker2d.geometry(config.robot if robot is None else robot)
     walk = config.walk
 
     def body(carry, inputs):
@@ -156,8 +156,9 @@ def evaluate(
       params: weights and desired values, shared by the population.
       config: static evaluation settings.
       osc: oscillator params, shared.
-      robot: a ``cpgevo.model.robot.Robot``; default the package's
-        ``cpgevo/model/assets/humanoid.xml``.
+      robot: a ``cpgevo.model.robot.Robot``; default ``config.robot`` (the
+        package's ``cpgevo/model/assets/humanoid.xml`` unless
+        ``config.model`` names another).
 
     Returns:
       ``FitnessResult(fitness[N], terms[N, 6])``; invalid walks get
@@ -166,7 +167,7 @@ def evaluate(
     genes = jnp.asarray(genes, jnp.float32)
     if genes.ndim != 2 or genes.shape[-1] != genome.N_GENES:
         raise ConfigError(f"genes must have shape [N, 53], got {genes.shape}")
-    geom = walker2d.geometry(robot)
+    geom = walker2d.geometry(config.robot if robot is None else robot)
     walker2d.feet(geom, config.walk)  # a clearance the robot cannot take: here
     f, terms = jax.vmap(lambda g: _evaluate_one(g, params, config, osc, geom))(genes)
     return FitnessResult(fitness=f, terms=terms)
@@ -209,13 +210,17 @@ class WalkReport(NamedTuple):
     steps: int
 
 
-def walk_report(genes, reading: str = gait.DEFAULT_READING) -> WalkReport:
+def walk_report(genes, reading: str = gait.DEFAULT_READING, model: str = "",
+                joint_map: str = "") -> WalkReport:  # fmt: skip
     """Walk ``genes[53]`` for the default evaluation (warm-up and scored
-    steps) with ``reading`` and report fitness, terms, distance and steps."""
-    config = FitnessConfig(reading=reading)
+    steps) with ``reading`` on the robot ``model`` (``joint_map``; ``""`` the
+    package's) and report fitness, terms, distance and steps."""
+    config = FitnessConfig(reading=reading, model=model, joint_map=joint_map)
     result = evaluate_population(jnp.asarray(genes)[None], config)
     total = config.warmup_steps + config.n_steps
-    trace = walker2d.simulate_walk(genes, total, settings=config.walk)
+    trace = walker2d.simulate_walk(
+        genes, total, robot=config.robot, settings=config.walk
+    )
     _, mu = genome.decode(genes)
     y = np.asarray(trace.y)
     theta = np.asarray(gait.oscillator_angles(y, mu, reading))

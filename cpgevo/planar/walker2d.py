@@ -262,7 +262,7 @@ def forward_distance(genes, config=None) -> np.ndarray:
 
 
 def _forward(genes, config):
-    geom = geometry()
+    geom = geometry(config.robot)
     osc = oscillator.default_params()
     walk = config.walk
 
