@@ -684,6 +684,7 @@ def _add_connections(sub):
         "(default 0.05)",
     )
     p.add_argument("--no-prune", action="store_true", help="ablation only")
+    _add_robot(p)
     p.add_argument(
         "--screen-3d",
         action="store_true",
@@ -717,8 +718,9 @@ def _cmd_connections(args):
     from cpgevo.analysis import connections_run
 
     sources = connections_run.collect_sources(
-        args.dirs, args.genes or [], args.paper, args.top_k
-    )
+        args.dirs, args.genes or [], args.paper, args.top_k,
+        robot={k.split(".")[1]: v for k, v in _robot_overrides(args).items()},
+    )  # fmt: skip
     report = connections_run.analyse(
         sources,
         args.out,

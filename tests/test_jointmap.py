@@ -259,3 +259,13 @@ def test_a_tiny_3d_evolution_on_the_mapped_robot(tmp_path):
     assert best["robot"]["model"] == str(KID)
     check = json.loads((out / "walk_check.json").read_text())
     assert check["standing"]["seconds"] > 0
+
+
+def test_connections_sources_walk_the_given_robot():
+    from cpgevo.analysis import connections_run
+
+    genes = Path(__file__).parent / "fixtures" / "walking_genome.json"
+    robot_cfg = {"model": str(KID), "joint_map": ""}
+    sources = connections_run.collect_sources((), [genes], True, robot=robot_cfg)
+    assert [s.config.model for s in sources] == [str(KID), str(KID)]
+    assert sources[0].config.robot.joint_map.path == KID_MAP

@@ -69,16 +69,25 @@ class Source:
     osc: Any
 
 
-def paper_source() -> Source:
-    """The paper's Table IV genome with the default fitness."""
+def _on_robot(config, robot: dict | None):
+    """The default fitness config on the robot ``robot`` (``model``,
+    ``joint_map``; None: the package's robot)."""
+    return config if not robot else dataclasses.replace(config, **robot)
+
+
+def paper_source(robot: dict | None = None) -> Source:
+    """The paper's Table IV genome with the default fitness (on ``robot``)."""
     params, config, osc = _defaults()
+    config = _on_robot(config, robot)
     return Source("Table IV", genome.paper_genome()[None], ["Table IV"], config,
                   params, osc)  # fmt: skip
 
 
-def genes_source(path) -> Source:
-    """A genes file (``genome.load_genes``) with the default fitness."""
+def genes_source(path, robot: dict | None = None) -> Source:
+    """A genes file (``genome.load_genes``) with the default fitness (on
+    ``robot``)."""
     params, config, osc = _defaults()
+    config = _on_robot(config, robot)
     genes = genome.load_genes(path)
     return Source(str(path), genes[None], [str(path)], config, params, osc)
 
@@ -192,19 +201,22 @@ def collect_sources(
     genes_files: Sequence = (),
     paper: bool = False,
     top_k: int | None = None,
+    robot: dict | None = None,
 ) -> list[Source]:
     """Every genome ``cpgevo connections`` analyses, each read and checked
     before anything is computed or written: the run folders' (``load_sources``),
     the genes files', and the paper's (``paper``, or when nothing else is
-    given). ``top_k`` needs a run folder (it reads the final population)."""
+    given). ``top_k`` needs a run folder (it reads the final population).
+    ``robot`` (``model``, ``joint_map``) is the robot of the genes files and
+    the paper's genome; a run folder's genomes walk on their run's robot."""
     if top_k is not None and (isinstance(top_k, bool) or top_k < 1):
         raise ConfigError(f"--top-k must be >= 1, got {top_k}")
     if top_k is not None and not dirs:
         raise ConfigError("--top-k needs a RUN_DIR (it reads the final population)")
     sources = [s for d in dirs for s in load_sources(d, top_k)]
-    sources += [genes_source(path) for path in genes_files]
+    sources += [genes_source(path, robot) for path in genes_files]
     if paper or not sources:
-        sources.append(paper_source())
+        sources.append(paper_source(robot))
     return sources
 
 
