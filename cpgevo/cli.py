@@ -283,15 +283,21 @@ def _add_robot(p):
     )
 
 
-def _robot_overrides(args) -> dict:
-    """``--model`` / ``--joint-map`` as config overrides, absolute paths (a
-    run resumes on its robot from any folder)."""
+def _robot_args(args) -> dict:
+    """``--model`` / ``--joint-map`` as ``{"model": ..., "joint_map": ...}``
+    (the FitnessConfig fields; only those given), absolute paths (a run
+    resumes on its robot from any folder)."""
     out = {}
-    for flag, key in (("model", "fitness.model"), ("joint_map", "fitness.joint_map")):
-        value = getattr(args, flag, None)
+    for key in ("model", "joint_map"):
+        value = getattr(args, key, None)
         if value:
             out[key] = str(Path(value).expanduser().resolve())
     return out
+
+
+def _robot_overrides(args) -> dict:
+    """:func:`_robot_args` as ``fitness.*`` config overrides."""
+    return {f"fitness.{k}": v for k, v in _robot_args(args).items()}
 
 
 def _add_physics(p):
@@ -519,7 +525,7 @@ def _cmd_walk(args):
     from cpgevo.plots.gait import plot_fig6, plot_oscillator
 
     genes = load_genes_file(args.genes) if args.genes else genome.paper_genome()
-    robot_cfg = {k.split(".")[1]: v for k, v in _robot_overrides(args).items()}
+    robot_cfg = _robot_args(args)
     rep = fitness.walk_report(genes, args.reading, **robot_cfg)
     out = Path(args.out)
     name = args.genes or "paper Table IV"
@@ -619,8 +625,8 @@ def _cmd_balance(args):
     bcfg = balance.default_config().replace(outputs=outputs)
     env_cfg = humanoid.default_config().replace(
         feedback=fb, init_noise=args.init_noise,
-        model_path=_robot_overrides(args).get("fitness.model"),
-        joint_map=_robot_overrides(args).get("fitness.joint_map"),
+        model_path=_robot_args(args).get("model"),
+        joint_map=_robot_args(args).get("joint_map"),
     )  # fmt: skip
     summary = balance_run.run_balance(
         args.out,
@@ -719,7 +725,7 @@ def _cmd_connections(args):
 
     sources = connections_run.collect_sources(
         args.dirs, args.genes or [], args.paper, args.top_k,
-        robot={k.split(".")[1]: v for k, v in _robot_overrides(args).items()},
+        robot=_robot_args(args),
     )  # fmt: skip
     report = connections_run.analyse(
         sources,
@@ -789,7 +795,7 @@ def _cmd_screen(args):
         physics=tuple(p.strip() for p in args.physics.split(",") if p.strip()),
         fitness_config=fitness.FitnessConfig(
             reading=args.reading,
-            **{k.split(".")[1]: v for k, v in _robot_overrides(args).items()},
+            **_robot_args(args),
         ),
     )
     screen.check_sources(args.run, args.genes)
@@ -856,7 +862,7 @@ def _cmd_check(args):
     c, paths = artifacts.check_run(
         args.dir, seconds=args.seconds, starts=args.starts, seed=args.seed,
         quick=args.quick, log=_log, video=args.video,
-        **{k.split(".")[1]: v for k, v in _robot_overrides(args).items()},
+        **_robot_args(args),
     )  # fmt: skip
     print(check.summary(c))
     print(f"check: {c['wall_s']:.0f} s; " + ", ".join(str(p) for p in paths))

@@ -104,11 +104,6 @@ def robot_record(fconfig) -> dict:
     return {"model": fconfig.model, "joint_map": fconfig.joint_map}
 
 
-def fconfig_label(fconfig) -> str:
-    """The robot of a fitness config in words."""
-    return fconfig.robot.label
-
-
 def describe_check(c: dict) -> str:
     """One line of ``fitness3d.check_walk``'s result (``walk_check.json``)."""
     s, p = c["standing"], c["perturbed"]
@@ -191,7 +186,7 @@ def check_run(
         if (fconfig.model, fconfig.joint_map) != ours:
             log(
                 "cpgevo check: note: the gait was evolved for "
-                f"{fconfig_label(cfg.fitness)}; walking it on {fconfig_label(fconfig)}"
+                f"{cfg.fitness.robot.label}; walking it on {fconfig.robot.label}"
             )
     c = check.run_check(gait_genes, fconfig, fb=fb, log=log, **options)
     c["robot"] = robot_record(fconfig)

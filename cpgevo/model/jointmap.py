@@ -362,25 +362,18 @@ def canonical_spec(model: Path, jmap: JointMap) -> mujoco.MjSpec:
     for name in jmap.fixed:
         spec.delete(joints[name])
 
-    # Renames in two passes (a model may use a canonical name for another joint).
-    for i, name in enumerate(names.values()):
+    # Joint names in two passes (a model may use a canonical name for another
+    # joint, and names stay unique); the references are strings, set once.
+    canon_of = {name: canon for canon, name in names.items()}
+    for i, name in enumerate(canon_of):
         joints[name].name = f"__cpgevo_{i}"
-    temp = {f"__cpgevo_{i}": c for i, c in enumerate(names)}
+    for name, canon in canon_of.items():
+        joints[name].name = canon
     for act in spec.actuators:
-        if act.target in names.values():
-            act.target = f"__cpgevo_{list(names.values()).index(act.target)}"
+        act.target = canon_of.get(act.target, act.target)
     for sensor in spec.sensors:
-        if sensor.objtype == mujoco.mjtObj.mjOBJ_JOINT and sensor.objname in mapped:
-            sensor.objname = f"__cpgevo_{list(names.values()).index(sensor.objname)}"
-    for j in spec.joints:
-        if j.name in temp:
-            j.name = temp[j.name]
-    for act in spec.actuators:
-        if act.target in temp:
-            act.target = temp[act.target]
-    for sensor in spec.sensors:
-        if sensor.objname in temp and sensor.objtype == mujoco.mjtObj.mjOBJ_JOINT:
-            sensor.objname = temp[sensor.objname]
+        if sensor.objtype == mujoco.mjtObj.mjOBJ_JOINT:
+            sensor.objname = canon_of.get(sensor.objname, sensor.objname)
 
     for canon in CANONICAL:
         j = spec.joint(canon)
