@@ -872,6 +872,125 @@ def _cmd_check(args):
     return 0
 
 
+# --- steer: a steering run's gait driven by commands (issue 23) --------------
+
+
+def _add_steer(sub):
+    p = sub.add_parser(
+        "steer",
+        help="walk a steering run's gait with speed and turn commands (MuJoCo C)",
+        description="Walk the best of a run evolved with [physics] commands = "
+        "true in MuJoCo C, its commands chosen each cycle: fixed (--speed, "
+        "--turn), a time table (--schedule FILE: rows t,v,w), a heading to hold "
+        "(--heading DEG) or waypoints to visit (--square SIDE, --waypoints FILE), "
+        "the last two with a proportional heading controller. From standing, "
+        "or --starts N perturbed starts. Writes steer.json, steer.png and "
+        "steer.mp4 in --out (default RUN_DIR/steer) "
+        "(cpgevo/analysis/steer_run.py).",
+    )
+    p.add_argument("dir", metavar="RUN_DIR", help="a finished steering run folder")
+    p.add_argument(
+        "--speed", type=float, default=0.1, help="forward speed command, m/s (0.1)"
+    )
+    p.add_argument(
+        "--turn",
+        type=float,
+        default=0.0,
+        help="yaw-rate command, rad/s, > 0 turns left (0)",
+    )
+    p.add_argument(
+        "--seconds", type=float, default=20.0, help="length of the walk (20)"
+    )
+    g = p.add_mutually_exclusive_group()
+    g.add_argument(
+        "--schedule", metavar="FILE", help="a command time table (CSV or JSON)"
+    )
+    g.add_argument(
+        "--heading",
+        type=float,
+        metavar="DEG",
+        help="hold this heading (deg, start's frame, > 0 left) at --speed",
+    )
+    g.add_argument(
+        "--square",
+        type=float,
+        metavar="SIDE",
+        help="walk a SIDE m square to the left at --speed",
+    )
+    g.add_argument(
+        "--waypoints",
+        metavar="FILE",
+        help="a JSON list of [x, y] (m, start's frame) to visit at --speed",
+    )
+    p.add_argument(
+        "--gain",
+        type=float,
+        default=1.0,
+        help="heading controller: rad/s of yaw rate per rad of error (1)",
+    )
+    p.add_argument(
+        "--starts",
+        type=int,
+        default=0,
+        help="walk N perturbed starts instead of standing (0)",
+    )
+    p.add_argument(
+        "--noise",
+        type=float,
+        default=0.02,
+        help="joint noise of the perturbed starts, rad (0.02)",
+    )
+    p.add_argument("--seed", type=int, default=1, help="the starts' seed (1)")
+    p.add_argument("--out", help="output folder (RUN_DIR/steer)")
+    p.add_argument(
+        "--no-video", dest="video", action="store_false", help="skip steer.mp4"
+    )
+    _add_robot(p)
+
+
+def _cmd_steer(args):
+    import math
+
+    from cpgevo.analysis import steer_run
+
+    if not math.isfinite(args.speed) or not math.isfinite(args.turn):
+        raise ConfigError(
+            f"--speed and --turn must be finite, got {args.speed}, {args.turn}"
+        )
+    common = {"speed": args.speed, "gain": args.gain}
+    if args.schedule:
+        plan = steer_run.Plan(
+            "table", table=steer_run.read_table(args.schedule), **common
+        )
+    elif args.heading is not None:
+        plan = steer_run.Plan("heading", heading=math.radians(args.heading), **common)
+    elif args.square is not None:
+        plan = steer_run.Plan(
+            "waypoints", waypoints=steer_run.square(args.square), **common
+        )
+    elif args.waypoints:
+        pts = steer_run.read_waypoints(args.waypoints)
+        plan = steer_run.Plan("waypoints", waypoints=pts, **common)
+    else:
+        plan = steer_run.Plan("fixed", turn=args.turn, **common)
+    rec, paths = steer_run.steer_run(
+        args.dir,
+        plan,
+        args.seconds,
+        starts=args.starts,
+        noise=args.noise,
+        seed=args.seed,
+        out=args.out,
+        video=args.video,
+        log=_log,
+        **_robot_args(args),
+    )
+    print("outputs: " + ", ".join(str(p) for p in paths))
+    if "video_error" in rec:
+        print(f"video: skipped ({rec['video_error']})")
+    return 0
+
+
 _COMMANDS = {
     "simulate": (_add_simulate, _cmd_simulate),
     "walk": (_add_walk, _cmd_walk),
@@ -884,6 +1003,7 @@ _COMMANDS = {
     "connections": (_add_connections, _cmd_connections),
     "screen": (_add_screen, _cmd_screen),
     "check": (_add_check, _cmd_check),
+    "steer": (_add_steer, _cmd_steer),
 }
 
 

@@ -128,6 +128,30 @@ def run3d(tmp_path_factory, planar_run):
     return path
 
 
+def test_a_steering_run_seeded_from_a_gait_starts_at_the_prior(tmp_path, planar_run):
+    """--init-from a run without command gains: the seeded genomes are the
+    source's best with command.GENE_START appended; config.json records the
+    physics options and where each comes from."""
+    from cpgevo.cpg import command
+
+    cfg = tiny3d(
+        evolution={"generations": 2},
+        physics={"seconds": 1.0, "commands": True, "command_segments": 1,
+                 "command_settle": 0.2},
+    )  # fmt: skip
+    assert cfg.n_genes == 57
+    path = tmp_path / "steer"
+    evolution.evolve(cfg, path, init_from=planar_run, until=0, **quiet())
+    src = checkpoint.restore(planar_run / "checkpoints")[1]
+    best6 = src["genes"][np.argsort(src["fitness"], kind="stable")[:6]]
+    gen0 = checkpoint.restore(path / "checkpoints", step=0)[1]["genes"]
+    np.testing.assert_array_equal(gen0[:, :53], best6)
+    np.testing.assert_array_equal(gen0[:, 53:], np.tile(command.GENE_START, (6, 1)))
+    opts = json.loads((path / "config.json").read_text())["physics_options"]
+    assert opts["timestep"] == {"value": 0.005, "from": "model"}
+    assert opts["solver"]["from"] == "project"
+
+
 def test_3d_run_is_seeded_and_records_it(run3d, planar_run):
     record = json.loads((run3d / "config.json").read_text())
     assert record["config"]["physics"]["kind"] == "3d"

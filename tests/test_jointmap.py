@@ -6,6 +6,7 @@ their bodies' origins, mesh feet, welded extras, a bent-knee keyframe, no
 floor, no IMU); ``kid.joints.toml`` maps it.
 """
 
+import dataclasses
 import json
 import shutil
 import subprocess
@@ -269,3 +270,65 @@ def test_connections_sources_walk_the_given_robot():
     sources = connections_run.collect_sources((), [genes], True, robot=robot_cfg)
     assert [s.config.model for s in sources] == [str(KID), str(KID)]
     assert sources[0].config.robot.joint_map.path == KID_MAP
+
+
+# -- the model's own physics options (issue 22) ----------------------------------
+
+
+def _kid_with_options(tmp_path, option: str) -> Path:
+    """kid.xml (and its map and mesh) with its <option> line replaced."""
+    _write_map(tmp_path, KID_MAP.read_text())
+    xml = (tmp_path / "kid.xml").read_text()
+    old = xml[xml.index("<option") : xml.index(">", xml.index("<option")) + 1]
+    (tmp_path / "kid.xml").write_text(xml.replace(old, option))
+    return tmp_path / "kid.xml"
+
+
+def test_the_models_own_physics_options_are_used(tmp_path):
+    """A model's timestep and iterations are its own unless the run sets
+    them; the solver, Jacobian and integrator are the project's (MJX's
+    LAPACK-free path), and config.json's record says which is which."""
+    from cpgevo.body import fitness3d, walk3d
+    from cpgevo.measure import terms
+
+    path = _kid_with_options(
+        tmp_path, '<option timestep="0.002" iterations="20" ls_iterations="6" '
+        'solver="Newton" integrator="RK4">'
+    )
+    fc = terms.FitnessConfig(model=str(path))
+    cfg = fitness3d.env_config(fc)
+    e = walk3d.env(cfg)
+    assert e.config.n_substeps == 5 and cfg.n_substeps == 5
+    opt = e.mj_model.opt
+    assert (opt.timestep, opt.iterations, opt.ls_iterations) == (0.002, 20, 6)
+    assert opt.solver == mujoco.mjtSolver.mjSOL_CG
+    assert opt.integrator == mujoco.mjtIntegrator.mjINT_EULER
+    rec = cfg.options_record()
+    assert rec["timestep"] == {"value": 0.002, "from": "model"}
+    assert rec["solver"] == {"value": "cg", "from": "project", "model_value": "newton"}
+    assert rec["integrator"]["model_value"] == "rk4"
+    run = fitness3d.env_config(dataclasses.replace(fc, timestep=0.005, iterations=8))
+    assert walk3d.env(run).mj_model.opt.timestep == 0.005
+    assert run.options_record()["iterations"] == {"value": 8, "from": "run"}
+    assert run.options_record()["ls_iterations"] == {"value": 6, "from": "model"}
+
+
+def test_a_model_timestep_that_does_not_fit_is_one_line(tmp_path):
+    """A model stepping 3 ms (not a divisor of the 0.01 s cycle) is refused
+    before a 3-D run writes anything, and runs with [fitness] timestep set."""
+    path = _kid_with_options(tmp_path, '<option timestep="0.003">')
+    out = tmp_path / "run"
+    cmd = [sys.executable, "-m", "cpgevo.cli", "evolve", "--preset", "quick3d",
+           "--generations", "1", "--model", str(path), "--out", str(out),
+           "--no-progress"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 2
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and "the model's own <option timestep>" in lines[0]
+    assert "0.003" in lines[0] and "[fitness] timestep" in lines[0]
+    assert not out.exists()
+    from cpgevo.evolve import config
+
+    cfg = config.from_dict({"preset": "quick3d",
+                            "fitness": {"model": str(path), "timestep": 0.005}})
+    assert cfg.fitness.timestep == 0.005

@@ -94,7 +94,8 @@ OUT_OF_RANGE = {
     ),
     ("run", "chunk"): (st.integers(max_value=0), "run.chunk"),
     ("run", "checkpoint_every"): (
-        st.integers().filter(lambda v: v < 1 or v % 50),  # every preset's chunk
+        # Not a multiple of any preset's chunk (1000, 500, 50, 5).
+        st.integers().filter(lambda v: v < 1 or v % 5),
         "run.checkpoint_every",
     ),
     ("run", "keep_checkpoints"): (st.integers(max_value=0), "run.keep_checkpoints"),

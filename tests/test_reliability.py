@@ -433,12 +433,12 @@ def test_real_write_failure_is_one_line_and_resumable(reference, tmp_path):
     cfg.write_text(TINY_TOML.replace("log_every = 4", f"log_every = {TOTAL}"))
     # The compile cache is read but never written under the limit (an entry
     # cut at LIMIT would poison it): nothing is big enough to be stored.
-    # LIMIT lets config.json (1608 bytes with the [physics] section, its
-    # feedback, disturbance and redraw keys, evolution.speculative* and the
-    # strategy keys) through and stops the first checkpoint (orbax's largest
-    # data file is 1874 bytes; measured), with room on both sides for a few
-    # more config keys.
-    limit = 1740
+    # LIMIT lets config.json (1894 bytes with the [physics] section, its
+    # feedback, disturbance, redraw and command keys, the robot's physics
+    # options, evolution.speculative* and the strategy keys) through and stops
+    # the first checkpoint (orbax's largest data file is over 2000 bytes;
+    # measured), with room on both sides for a few more config keys.
+    limit = 2000
     cache = Path(
         os.environ.get("CPGEVO_JAX_CACHE", Path.home() / ".cache" / "cpgevo" / "jax")
     )

@@ -108,7 +108,8 @@ def test_mjx_closed_loop_agrees_with_c(ec, genes3d):
     c = _closed("c", ec, genes, G, qpos, qvel, 30)
     j = _closed("jax", ec, genes, G, qpos, qvel, 30)
     np.testing.assert_allclose(j[..., :3], c[..., :3], atol=2e-3)
-    np.testing.assert_allclose(j[..., 8:], c[..., 8:], atol=2e-3)
+    np.testing.assert_allclose(j[..., 8:14], c[..., 8:14], atol=2e-3)  # soles, m
+    np.testing.assert_allclose(j[..., walk3d.YAW], c[..., walk3d.YAW], atol=5e-3)
 
 
 def test_feedback_gains_are_genes_of_the_evaluator(genes3d):
@@ -348,7 +349,8 @@ def test_mjx_disturbed_walk_agrees_with_c(ec, walk_targets):
     run = jax.jit(lambda q, v, x: walk3d.observe_mjx(env, q, v, x, d))
     j = np.asarray(run(jnp.asarray(qpos), jnp.asarray(qvel), jnp.asarray(t)))
     np.testing.assert_allclose(j[..., :3], c[..., :3], atol=2e-3)
-    np.testing.assert_allclose(j[..., 8:], c[..., 8:], atol=2e-3)
+    np.testing.assert_allclose(j[..., 8:14], c[..., 8:14], atol=2e-3)  # soles, m
+    np.testing.assert_allclose(j[..., walk3d.YAW], c[..., walk3d.YAW], atol=5e-3)
 
 
 def test_imu_noise_reaches_the_feedback_only(ec, genes3d):

@@ -97,7 +97,8 @@ def collect_candidates(
                     break
                 n0 = len(out)
                 label = f"{rd.name}{'/' + name if name else ''}:pop#{rank}"
-                add(label, str(rd / runfolder.CHECKPOINTS), genes[i])
+                # The gait: the first 53 (feedback and command gains follow).
+                add(label, str(rd / runfolder.CHECKPOINTS), genes[i][: genome.N_GENES])
                 taken += len(out) > n0
     for gf in map(Path, genes_files):
         add(gf.stem, str(gf), genome.load_genes(gf))

@@ -135,7 +135,7 @@ def _summary(r: dict, n: int) -> dict:
 
 def heading(obs: np.ndarray, cycles: int) -> float:
     """The robot's heading (rad, 0 along +x) over ``cycles`` control cycles of
-    ``obs[T, 14]``: the direction normal to the mean right-to-left foot vector
+    ``obs[T, 15]``: the direction normal to the mean right-to-left foot vector
     (a gait cycle's mean cancels the feet's fore-aft swing)."""
     d = np.mean(obs[:cycles, 8:10] - obs[:cycles, 11:13], axis=0)
     return float(np.arctan2(-d[0], d[1]))

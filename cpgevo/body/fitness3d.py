@@ -11,7 +11,7 @@ One evaluation of N genomes::
     genes[N, 53] -> servo targets [N, T, 12]        (JAX: cpgevo.cpg.controller)
     x K starts (start 0 nominal, the others perturbed) -> [N*K] robots
     physics, arms at 0                               (MuJoCo C or MJX-JAX)
-        -> per control step: trunk, CoM, both soles, uprightness  [N*K, T, 14]
+        -> per control step: trunk, CoM, both soles, uprightness  [N*K, T, 15]
     score each walk (JAX), aggregate over the K starts -> fitness[N], terms[N, 9]
 
 The walks are ``cpgevo.body.walk3d``'s. Physics (``impl``): ``"c"`` is MuJoCo C
@@ -74,9 +74,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cpgevo.body import feedback, humanoid, walk3d
-from cpgevo.body.physics import TERM_NAMES, PhysicsConfig, resolve_impl
-from cpgevo.cpg import genome
+from cpgevo.body import feedback, humanoid, steer, walk3d
+from cpgevo.body.physics import PhysicsConfig, resolve_impl, term_names
+from cpgevo.cpg import command, genome
 from cpgevo.cpg.controller import Controller
 from cpgevo.cpg.oscillator import CONTROL_PERIOD_S
 from cpgevo.errors import ConfigError
@@ -88,12 +88,17 @@ SUPPORT_SWITCH_HEIGHT = 0.003  # m: support passes when its sole rises this much
 
 
 def env_config(fitness_config: fterms.FitnessConfig) -> humanoid.HumanoidConfig:
-    """The humanoid settings of a 3-D evaluation: the project's physics options
-    (``humanoid.default_config``), the run's joint reading and crossing rule,
-    no reset (a walk ends at its first fall), the run's robot."""
+    """The humanoid settings of a 3-D evaluation: the run's robot and its
+    physics options (the model's own ``<option>`` where the run sets none,
+    ``humanoid.HumanoidConfig.resolved``), the run's joint reading and
+    crossing rule, no reset (a walk ends at its first fall)."""
+    f = fitness_config
     return humanoid.default_config().replace(
-        model_path=fitness_config.model or None,
-        joint_map=fitness_config.joint_map or None,
+        model_path=f.model or None,
+        joint_map=f.joint_map or None,
+        timestep=f.timestep or None,
+        iterations=f.iterations or None,
+        ls_iterations=f.ls_iterations or None,
         reading=fitness_config.reading,
         foot_clearance=fitness_config.foot_clearance,
         reset_on_fall=False,
@@ -165,9 +170,11 @@ def disturbances(physics: PhysicsConfig, seed: int, draw: int = 0) -> tuple | No
 
 
 def score_walk(obs, params: fterms.FitnessParams, fconfig, physics: PhysicsConfig,
-               env_cfg: humanoid.HumanoidConfig, robot):  # fmt: skip
+               env_cfg: humanoid.HumanoidConfig, robot, cmd=None):  # fmt: skip
     """One walk's fitness and terms ``[9]`` from its observations
-    ``obs[T, 14]`` (module docstring)."""
+    ``obs[T, 15]`` (module docstring); a steering run's walk (``cmd[T, 2]``,
+    its commands) scores its tracking (``steer.tracking``) in place of the
+    progress term, and has two more terms."""
     n = obs.shape[0]
     half = jnp.asarray(robot.foot_half_size, jnp.float32)
     sole_drop = jnp.array([0.0, 0.0, half[2]], jnp.float32)
@@ -227,14 +234,18 @@ def score_walk(obs, params: fterms.FitnessParams, fconfig, physics: PhysicsConfi
                       0.0, 0.0, 0.0, 0.0]).astype(jnp.float32)  # fmt: skip
     terms6 = jnp.where(n_scored > 0, terms6, none)
     horizon = jnp.float32(n * DT)
-    progress = jnp.clip(forward / (params.desired_speed * horizon), -1.0, 1.0)
-    f = (
-        fterms.combine(terms6, params.weights)
-        + physics.fall_weight * jnp.where(first < n, 1.0 - 0.5 * t_fall / horizon, 0.0)
-        + physics.progress_weight * (1.0 - progress)
+    f = fterms.combine(terms6, params.weights) + physics.fall_weight * jnp.where(
+        first < n, 1.0 - 0.5 * t_fall / horizon, 0.0
     )
-    extra = jnp.stack([t_fall, forward / horizon, (first >= n).astype(jnp.float32)])
-    return f, jnp.concatenate([terms6, extra])
+    extra = [t_fall, forward / horizon, (first >= n).astype(jnp.float32)]
+    if cmd is None:
+        progress = jnp.clip(forward / (params.desired_speed * horizon), -1.0, 1.0)
+        f = f + physics.progress_weight * (1.0 - progress)
+    else:
+        err, ev, ew = steer.tracking(obs, cmd, first, physics)
+        f = f + physics.command_weight * err
+        extra += [ev, ew]
+    return f, jnp.concatenate([terms6, jnp.stack(extra)])
 
 
 # -- the evaluator -----------------------------------------------------------------
@@ -247,7 +258,9 @@ def evaluator(physics: PhysicsConfig, seed: int):
     for the same arguments (so the driver's compiled chunks are reused).
 
     ``G`` is 53, plus one per evolved gain of ``physics.feedback``; with
-    feedback the walks run closed-loop (``walk3d.closed_loop``).
+    feedback the walks run closed-loop (``walk3d.closed_loop``). A steering
+    run (``physics.commands``) has 4 command gains last, and each walk
+    follows its schedule (``steer.schedules``; open loop without feedback).
 
     ``evaluate(..., draw=d)``, ``d`` an int32 (traced), walks draw ``d`` of
     the starts and disturbances (``physics.redraw_every``); without it (or
@@ -280,23 +293,35 @@ def evaluator(physics: PhysicsConfig, seed: int):
         if drawn and physics.disturbed:  # draw -> its K disturbances, on the host
             rows = functools.partial(disturbances, physics, seed)
             extra = {"draw": draw}
+        cmds, steering = None, {}
+        if physics.commands:  # [N*K, T, 2], genome-major like the starts
+            per_start = (steer.drawn_schedules(physics, seed, draw) if drawn
+                         else jnp.asarray(steer.schedules(physics, seed)))  # fmt: skip
+            cmds = jnp.tile(per_start, (n, 1, 1))
+            K = command.gains(genes)
+            steering = {"K": jnp.repeat(K, k, axis=0), "commands": cmds}
         if fb.on:
-            W, mu, G = feedback_genome(genes, fb, robot, fconfig.reading)
+            gait = genes[:, : genes.shape[1] - physics.n_command_genes]
+            W, mu, G = feedback_genome(gait, fb, robot, fconfig.reading)
             W, mu, G = (jnp.repeat(x, k, axis=0) for x in (W, mu, G))
             obs = walk3d.closed_loop(impl, env_cfg, W, mu, G, qpos0, qvel0, t, osc,
                                      rows, max_latency=physics.latency,
-                                     **extra)  # fmt: skip
+                                     **extra, **steering)  # fmt: skip
         else:
             legs = Controller(osc=osc, reading=fconfig.reading, feet=env.feet)
-            targets = legs.rollout_genes(genes, t)
-            targets = jnp.repeat(targets, k, axis=0)  # [N*K, T, 12], genome-major
+            if physics.commands:
+                targets = steer.rollout_genes(legs, genes, per_start)
+                targets = targets.reshape((n * k, t, 12))
+            else:
+                targets = legs.rollout_genes(genes, t)
+                targets = jnp.repeat(targets, k, axis=0)  # [N*K, T, 12], genome-major
             if impl == "c":
                 obs = walk3d.observe_c(cphys, qpos0, qvel0, targets, rows, **extra)
             else:
                 obs = walk3d.observe_mjx(env, qpos0, qvel0, targets, rows, **extra)
         f, terms = jax.vmap(
-            lambda o: score_walk(o, fparams, fconfig, physics, env_cfg, robot)
-        )(obs)
+            lambda o, c: score_walk(o, fparams, fconfig, physics, env_cfg, robot, c)
+        )(obs, cmds)
         f, terms = f.reshape(n, k), terms.reshape(n, k, -1)
         fit = jnp.mean(f, axis=1) if physics.aggregate == "mean" else jnp.max(f, 1)
         terms = jnp.mean(terms, axis=1)
@@ -349,7 +374,7 @@ def walk_metrics(genes, physics: PhysicsConfig, fconfig=None, params=None,
         jnp.asarray(np.atleast_2d(genes), jnp.float32)
     )
     out = {"fitness": np.asarray(fit)}
-    out.update({n: np.asarray(terms[:, i]) for i, n in enumerate(TERM_NAMES)})
+    out.update({n: np.asarray(terms[:, i]) for i, n in enumerate(term_names(physics))})
     return out
 
 

@@ -71,10 +71,12 @@ class HumanoidConfig:
       joint_map: its joint map (``cpgevo.model.jointmap``), ``None`` for the
         model's own ``<model>.joints.toml`` or the identity map.
       timestep: physics step in s; ``0.01 / timestep`` must be an integer
-        (the number of substeps per 0.01 s control cycle, Table II).
+        (the number of substeps per 0.01 s control cycle, Table II). None:
+        the model's own ``<option timestep>`` (:meth:`resolved`).
       solver: constraint solver; only ``"cg"`` (module docstring).
-      iterations: solver iterations per physics step.
-      ls_iterations: line-search iterations per solver iteration.
+      iterations: solver iterations per physics step; None: the model's own.
+      ls_iterations: line-search iterations per solver iteration; None: the
+        model's own.
       fall_tilt: a fall when the trunk's z axis leans more than this from
         vertical (rad).
       fall_height: a fall when the root body origin (hip height, 0.279 m when
@@ -94,10 +96,10 @@ class HumanoidConfig:
 
     model_path: str | None = None
     joint_map: str | None = None
-    timestep: float = 0.005
+    timestep: float | None = None
     solver: str = "cg"
-    iterations: int = 10
-    ls_iterations: int = 4
+    iterations: int | None = None
+    ls_iterations: int | None = None
     fall_tilt: float = 0.8
     fall_height: float = 0.15
     reset_on_fall: bool = True
@@ -107,11 +109,8 @@ class HumanoidConfig:
     feedback: feedback.FeedbackConfig = feedback.FeedbackConfig()
 
     def __post_init__(self):
-        ratio = oscillator.CONTROL_PERIOD_S / self.timestep if self.timestep > 0 else 0
-        if not (self.timestep > 0 and abs(ratio - round(ratio)) < 1e-9 and ratio >= 1):
-            raise ConfigError(
-                f"timestep must divide the 0.01 s control period, got {self.timestep}"
-            )
+        if self.timestep is not None:
+            _check_timestep(self.timestep, "timestep")
         if self.solver not in SOLVERS:
             raise ConfigError(
                 f"solver must be one of {SOLVERS} (the LAPACK-free MJX path, "
@@ -119,6 +118,8 @@ class HumanoidConfig:
             )
         for name in ("iterations", "ls_iterations"):
             value = getattr(self, name)
+            if value is None:
+                continue
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
                 raise ConfigError(f"{name} must be a positive integer, got {value!r}")
         if not 0 < self.fall_tilt < np.pi:
@@ -131,10 +132,83 @@ class HumanoidConfig:
 
     @property
     def n_substeps(self) -> int:
-        return round(oscillator.CONTROL_PERIOD_S / self.timestep)
+        return round(oscillator.CONTROL_PERIOD_S / self.resolved().timestep)
 
     def replace(self, **changes) -> HumanoidConfig:
         return dataclasses.replace(self, **changes)
+
+    def resolved(self, robot: Robot | None = None) -> HumanoidConfig:
+        """These settings with each physics option left to the model (None)
+        set from the model's own ``<option>`` (``robot``, default: the
+        configured model). Raises ``ConfigError`` in one line when the
+        model's timestep does not divide the control period."""
+        missing = [n for n in MODEL_OPTIONS if getattr(self, n) is None]
+        if not missing:
+            return self
+        own = model_options(robot) if robot is not None else _options_of(
+            self.model_path, self.joint_map
+        )  # fmt: skip
+        if self.timestep is None:
+            _check_timestep(own["timestep"], "the model's own <option timestep>")
+        return self.replace(**{n: own[n] for n in missing})
+
+    def options_record(self, robot: Robot | None = None) -> dict:
+        """Which physics options the walks use and where each comes from:
+        ``{name: {"value", "from"}}``, ``from`` one of ``"run"`` (set in the
+        run's config), ``"model"`` (the model's own ``<option>``) or
+        ``"project"`` (what every walk here uses: the CG solver, the sparse
+        Jacobian and Euler integration of the LAPACK-free MJX path, so MuJoCo
+        C and MJX step the same model), with the model's own value when it
+        differs (``"model_value"``). What ``config.json`` records."""
+        robot = load_robot(self.model_path, self.joint_map) if robot is None else robot
+        own = model_options(robot)
+        out = {}
+        for name in MODEL_OPTIONS:
+            given = getattr(self, name)
+            out[name] = {"value": own[name] if given is None else given,
+                         "from": "model" if given is None else "run"}  # fmt: skip
+        for name, value in PROJECT_OPTIONS.items():
+            entry = {"value": value, "from": "project"}
+            if own[name] != value:
+                entry["model_value"] = own[name]
+            out[name] = entry
+        return out
+
+
+MODEL_OPTIONS = ("timestep", "iterations", "ls_iterations")
+# Set on every model: the LAPACK-free MJX path (module docstring).
+PROJECT_OPTIONS = {"solver": "cg", "jacobian": "sparse", "integrator": "euler"}
+_SOLVER_NAMES = {0: "pgs", 1: "cg", 2: "newton"}
+_JACOBIAN_NAMES = {0: "dense", 1: "sparse", 2: "auto"}
+_INTEGRATOR_NAMES = {0: "euler", 1: "rk4", 2: "implicit", 3: "implicitfast"}
+
+
+def model_options(robot: Robot) -> dict:
+    """The physics options of ``robot``'s own MJCF (``<option>``, MuJoCo's
+    defaults where it sets none)."""
+    opt = robot.mj_model.opt
+    return {
+        "timestep": float(opt.timestep),
+        "iterations": int(opt.iterations),
+        "ls_iterations": int(opt.ls_iterations),
+        "solver": _SOLVER_NAMES.get(int(opt.solver), str(opt.solver)),
+        "jacobian": _JACOBIAN_NAMES.get(int(opt.jacobian), str(opt.jacobian)),
+        "integrator": _INTEGRATOR_NAMES.get(int(opt.integrator), str(opt.integrator)),
+    }
+
+
+def _options_of(model_path, joint_map) -> dict:
+    return model_options(load_robot(model_path, joint_map))
+
+
+def _check_timestep(timestep, what: str) -> None:
+    ok = isinstance(timestep, int | float) and not isinstance(timestep, bool)
+    ratio = oscillator.CONTROL_PERIOD_S / timestep if ok and timestep > 0 else 0
+    if not (ok and timestep > 0 and abs(ratio - round(ratio)) < 1e-9 and ratio >= 1):
+        raise ConfigError(
+            f"{what} must divide the 0.01 s control period, got {timestep} s "
+            "(set [fitness] timestep, e.g. 0.005)"
+        )
 
 
 def default_config() -> HumanoidConfig:
@@ -205,6 +279,15 @@ def quat_to_tilt(quat: jax.Array) -> jax.Array:
     pitch = jnp.arcsin(sin_pitch)
     roll = jnp.arctan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
     return jnp.stack([pitch, roll], axis=-1)
+
+
+def quat_to_yaw(quat):
+    """Yaw (rad, about +z, > 0 turned left, in (-pi, pi]) of a unit
+    quaternion ``[..., 4]`` (w, x, y, z): the z of :func:`quat_to_tilt`'s
+    intrinsic z-y-x angles. Works on NumPy and JAX arrays."""
+    w, x, y, z = (quat[..., i] for i in range(4))
+    xp = jnp if isinstance(quat, jax.Array) else np
+    return xp.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
 
 
 def upright(quat):
@@ -316,6 +399,8 @@ class HumanoidEnv:
         if robot is None:
             robot = load_robot(self.config.model_path, self.config.joint_map)
         self.robot = robot
+        # Every physics option set: the model's own where the config leaves it.
+        self.config = self.config.resolved(robot)
         self.mj_model = self.make_mj_model(self.config, self.robot)
         self.mjx_model = _uncommitted(mjx.put_model(self.mj_model, impl="jax"))
         self.feet = foot_geometry(self.robot, self.config.foot_clearance)
@@ -363,6 +448,7 @@ class HumanoidEnv:
             m0, mujoco.mjtObj.mjOBJ_BODY, int(robot.root_body)
         )
         m = spec.compile()
+        config = config.resolved(robot)
         m.opt.timestep = config.timestep
         m.opt.solver = {"cg": mujoco.mjtSolver.mjSOL_CG}[config.solver]
         m.opt.iterations = config.iterations

@@ -35,6 +35,9 @@ AGGREGATES = ("mean", "worst")
 EXTRA_TERMS = ("survival_s", "forward_speed", "upright_fraction")
 TERM_NAMES = fterms.TERM_NAMES + EXTRA_TERMS
 N_TERMS = len(TERM_NAMES)
+# A steering run's two more terms (``commands = true``): the mean absolute
+# speed (m/s) and yaw-rate (rad/s) errors over its walks' command segments.
+COMMAND_TERMS = ("command_speed_error", "command_turn_error")
 # The [physics] keys that disturb the 3-D walks (0 each: none).
 DISTURBANCES = ("push_impulse", "mass_range", "friction_range", "stiffness_range",
                 "latency", "slope", "imu_noise")  # fmt: skip
@@ -93,6 +96,21 @@ class PhysicsConfig:
             the same draw (common random numbers within a block) and no
             genome keeps a score earned on starts the others no longer face
             (docs/evolution.md, "Fresh draws").
+        commands: steering (beyond the paper, 3-D only; ``cpgevo.body.steer``):
+            each walk follows a schedule of speed and yaw-rate commands, four
+            command gains (``cpgevo.cpg.command``) are genes after the 53 and
+            any evolved feedback gains, and the fitness scores the tracking
+            in place of the progress term.
+        speed_range, turn_range: ``[low, high]`` of the drawn speed (m/s) and
+            yaw-rate (rad/s) commands.
+        command_segments: segments of a walk, each with its own command (the
+            first is the neutral command, ``command.V_REF`` and no turn).
+        command_settle: s at each segment's start not scored (the gait
+            settles on its new command).
+        command_weight: weight of the tracking error (each of speed and yaw
+            rate normalised by ``steer.SPEED_TOL``, ``steer.TURN_TOL`` and
+            capped at ``steer.ERROR_CAP``; a segment the robot falls in
+            scores the cap).
     """
 
     kind: str = "planar"
@@ -115,6 +133,12 @@ class PhysicsConfig:
     slope: float = 0.0
     imu_noise: float = 0.0
     redraw_every: int = 0
+    commands: bool = False
+    speed_range: tuple[float, ...] = (0.05, 0.2)
+    turn_range: tuple[float, ...] = (-0.3, 0.3)
+    command_segments: int = 4
+    command_settle: float = 1.0
+    command_weight: float = 1.0
 
     def __post_init__(self):
         for name, aliases in (("kind", KIND_ALIASES), ("impl", IMPL_ALIASES)):
@@ -162,6 +186,7 @@ class PhysicsConfig:
                 f"physics.feedback_gain_max must be finite and > 0, got {g}"
             )
         self._check_disturbances()
+        self._check_commands()
         r = self.redraw_every
         if not isinstance(r, int) or isinstance(r, bool) or r < 0:
             raise ConfigError(
@@ -197,6 +222,42 @@ class PhysicsConfig:
                 'physics disturbances (push_impulse, ...) need kind = "3d"'
             )
 
+    def _check_commands(self):
+        if not isinstance(self.commands, bool):
+            raise ConfigError(
+                f"physics.commands must be true or false, got {self.commands!r}"
+            )
+        for name, top in (("speed_range", 1.0), ("turn_range", 2.0)):
+            r = tuple(getattr(self, name))
+            low = 0.0 if name == "speed_range" else -top
+            ok = len(r) == 2 and all(np.isfinite(x) for x in r)
+            if not (ok and low <= r[0] <= r[1] <= top):
+                raise ConfigError(
+                    f"physics.{name} must be [low, high] with {low:g} <= low <= high "
+                    f"<= {top:g}, got {list(r)}"
+                )
+        n = self.command_segments
+        if not isinstance(n, int) or isinstance(n, bool) or n < 1:
+            raise ConfigError(
+                f"physics.command_segments must be an integer >= 1, got {n!r}"
+            )
+        w = self.command_weight
+        if not (np.isfinite(w) and w >= 0):
+            raise ConfigError(
+                f"physics.command_weight must be finite and >= 0, got {w}"
+            )
+        settle = self.command_settle
+        if not (np.isfinite(settle) and settle >= 0):
+            raise ConfigError(f"physics.command_settle must be >= 0 s, got {settle}")
+        seg = self.seconds / n
+        if self.commands and seg - settle < 0.5 - 1e-9:
+            raise ConfigError(
+                f"physics.command_settle must leave >= 0.5 s of each {seg:g} s command "
+                f"segment scored (seconds / command_segments), got {settle}"
+            )
+        if self.commands and not self.three_d:
+            raise ConfigError('physics.commands needs kind = "3d"')
+
     @property
     def disturbed(self) -> bool:
         """Any disturbance during the walks (``push_impulse``, ...)."""
@@ -222,10 +283,19 @@ class PhysicsConfig:
         """Genes after the 53: one per evolved feedback gain."""
         return len(self.feedback_config.evolved)
 
+    @property
+    def n_command_genes(self) -> int:
+        """Genes after the feedback gains: the command gains of a steering run."""
+        from cpgevo.cpg import command
+
+        return command.N_GENES if self.commands else 0
+
 
 def term_names(physics: PhysicsConfig | None) -> tuple[str, ...]:
     """The names of a run's fitness terms (6 planar, 9 in 3-D)."""
-    return TERM_NAMES if physics is not None and physics.three_d else fterms.TERM_NAMES
+    if physics is None or not physics.three_d:
+        return fterms.TERM_NAMES
+    return TERM_NAMES + (COMMAND_TERMS if physics.commands else ())
 
 
 def resolve_impl(impl: str) -> str:

@@ -15,7 +15,7 @@ random stream a parameter).
 
 Per control cycle (0.01 s, ``n_substeps`` physics steps, arms at 0) every
 walk records :data:`OBS`: the trunk's position and forward speed, its
-uprightness, the CoM and both foot boxes' centres.
+uprightness, the CoM, both foot boxes' centres and the trunk's heading.
 
 Open loop (the paper's oscillator: its S_i is constant): a genome's servo
 targets do not depend on the body, so they are computed first
@@ -34,7 +34,7 @@ alternate inside one ``lax.scan`` (:func:`closed_loop`)::
     signals = feedback.signals(tilt, gyro, soles)   [B, 5]   (after the last cycle)
     oscillator cycle with tonic + G_b @ signals     -> leg targets q[B, 12]  (JAX)
     one physics cycle of q                          MuJoCo C: a host call; MJX: vmapped
-    -> OBS [B, 14], senses (quaternion, gyro, sole bottoms) [B, 9]
+    -> OBS [B, 15], senses (quaternion, gyro, sole bottoms) [B, 9]
 
 MuJoCo C's state crosses JAX between cycles as the raw bits of its float64
 integration state (``mjSTATE_INTEGRATION``: time, qpos, qvel, act, the
@@ -82,13 +82,14 @@ from mujoco import mjx
 from mujoco import rollout as mj_rollout
 
 from cpgevo.body import feedback, humanoid
-from cpgevo.cpg import genome, oscillator
+from cpgevo.cpg import command, genome, oscillator
 from cpgevo.cpg.controller import Controller
 from cpgevo.errors import ConfigError
 
 # Observation layout per control step (both physics).
 OBS = ("x", "y", "z", "vx", "upright", "com_x", "com_y", "com_z",
-       "lx", "ly", "lz", "rx", "ry", "rz")  # fmt: skip
+       "lx", "ly", "lz", "rx", "ry", "rz", "yaw")  # fmt: skip
+YAW = OBS.index("yaw")  # the trunk's heading (rad, humanoid.quat_to_yaw)
 N_OBS = len(OBS)
 # What the feedback reads after a cycle: the trunk's orientation quaternion
 # (w, x, y, z), its gyro (rad/s) and the two soles' bottom heights (m).
@@ -285,7 +286,7 @@ def n_threads() -> int:
 class CPhysics:
     """Batched MuJoCo C walks (float64) for host callbacks.
 
-    ``walk(qpos0[B, nq], qvel0[B, nv], targets[B, T, 12]) -> obs[B, T, 14]``
+    ``walk(qpos0[B, nq], qvel0[B, nv], targets[B, T, 12]) -> obs[B, T, 15]``
     (float64, :data:`OBS` after each 0.01 s control cycle; ``run``: float32):
     arms at 0, the leg servo targets held for the cycle's ``n_substeps``
     physics steps, one ``mujoco.rollout`` over the batch on a pool of
@@ -371,6 +372,7 @@ class CPhysics:
                 sens[..., ca : ca + 3],
                 sens[..., fa[0] : fa[0] + 3],
                 sens[..., fa[1] : fa[1] + 3],
+                humanoid.quat_to_yaw(qpos[..., 3:7])[..., None],
             ],
             axis=-1,
         )
@@ -416,7 +418,7 @@ class CPhysics:
         return qpos, qvel, sens
 
     def walk(self, qpos0, qvel0, targets, disturbances=None) -> np.ndarray:
-        """Open-loop walks of leg targets ``[B, T, 12]``: ``obs[B, T, 14]``
+        """Open-loop walks of leg targets ``[B, T, 12]``: ``obs[B, T, 15]``
         (float64); ``disturbances``: one :class:`Disturbance` per walk (or
         one for all), None for none."""
         qpos0, qvel0 = np.asarray(qpos0, np.float64), np.asarray(qvel0, np.float64)
@@ -473,7 +475,7 @@ class CPhysics:
 
     def step(self, state, q_leg, disturbances=None):
         """One control cycle of leg targets ``q_leg[B, 12]`` (arms at 0) from
-        integration states ``state[B, n]``: ``(state, obs[B, 14], senses[B, 9])``.
+        integration states ``state[B, n]``: ``(state, obs[B, 15], senses[B, 9])``.
 
         One ``mujoco.batch.Batch`` call steps the whole batch in C on
         :attr:`threads` threads: it loads each walk's row into an MjData,
@@ -612,7 +614,7 @@ _targets_jit = jax.jit(_targets, static_argnums=(2, 4))
 
 
 def first_fall(obs, qpos0, cfg: humanoid.HumanoidConfig) -> dict:
-    """Walks ``obs[N, T, 14]`` from ``qpos0[N, nq]`` scored up to their first
+    """Walks ``obs[N, T, 15]`` from ``qpos0[N, nq]`` scored up to their first
     fall (``humanoid.fallen``): ``first_fall_s`` (the end if none),
     ``forward_m`` and ``lateral_m`` (the root at the first fall or the end,
     from the start) and ``fell`` (bool), each ``[N]``. NumPy: float64 walks stay
@@ -691,7 +693,7 @@ def c_first_fall(genes, seconds: float, env_config=None, noise: float = 0.0,
 
 def observe_c(cphys: CPhysics, qpos0, qvel0, targets, disturbances=None,
               draw=None):  # fmt: skip
-    """Open loop in MuJoCo C from inside jit: ``obs[..., T, 14]``.
+    """Open loop in MuJoCo C from inside jit: ``obs[..., T, 15]``.
     ``disturbances``: a tuple of K, walk ``i`` of the flattened batch taking
     ``disturbances[i % K]`` (the evaluator's genome-major rows), or None;
     with a traced ``draw``, a host function ``draw -> tuple of K``."""
@@ -753,7 +755,7 @@ def _c_start(cphys: CPhysics, qpos0, qvel0):
 
 
 def _c_step(cphys: CPhysics, bits, q_leg, disturbances=None, draw=None):
-    """``(bits, obs[B, 14], senses[B, 9])``: one cycle from inside jit
+    """``(bits, obs[B, 15], senses[B, 9])``: one cycle from inside jit
     (``disturbances`` a tuple, or with a traced ``draw`` a host function
     ``draw -> tuple``, as in :func:`observe_c`)."""
     b = bits.shape[:-1]
@@ -798,6 +800,7 @@ def _mjx_obs(env: humanoid.HumanoidEnv, d):
             d.subtree_com[r.root_body],
             d.geom_xpos[feet[0]],
             d.geom_xpos[feet[1]],
+            humanoid.quat_to_yaw(d.qpos[3:7])[None],
         ]
     )
     gyro = d.sensordata[r.gyro_adr : r.gyro_adr + 3]
@@ -826,7 +829,7 @@ def _mjx_observe_one(env: humanoid.HumanoidEnv, qpos0, qvel0, targets):
 
 def observe_mjx(env: humanoid.HumanoidEnv, qpos0, qvel0, targets, disturbances=None,
                 draw=None):  # fmt: skip
-    """Open loop in MJX: ``obs[B, T, 14]``; ``disturbances`` as in
+    """Open loop in MJX: ``obs[B, T, 15]``; ``disturbances`` as in
     :func:`observe_c` (batched model fields and pushes, :func:`mjx_disturbances`;
     with a traced ``draw``, :func:`drawn_arrays`)."""
     b = targets.shape[0]
@@ -1041,26 +1044,38 @@ def robustness(genes, seconds: float, n: int, noise: float, seed: int = 0,
 # -- the closed loop ------------------------------------------------------------
 
 
-def feedback_step(osc, reading: str, feet, W, mu, G, s, senses, eps=None):
+def feedback_step(osc, reading: str, feet, W, mu, G, s, senses, eps=None, K=None,
+                  cmd=None):  # fmt: skip
     """One control cycle of the oscillator with feedback: ``(state, q[12])``.
 
     The tonic input adds ``G[12, 5] @ feedback.signals`` of the trunk's tilt
     and gyro and the soles' heights (``senses[9]``, read after the previous
-    cycle), ``eps[5]`` of IMU noise added to the tilt and gyro read."""
+    cycle), ``eps[5]`` of IMU noise added to the tilt and gyro read. With
+    command gains ``K[4]`` the cycle follows command ``cmd[2]``
+    (``command.step``)."""
     tilt, gyro = humanoid.quat_to_tilt(senses[:4]), senses[4:7]
     if eps is not None:
         tilt, gyro = tilt + eps[:2], gyro + eps[2:]
     u = G @ feedback.signals(tilt, gyro, senses[7:9])
+    if K is not None:
+        legs = Controller(osc=osc, reading=reading, feet=feet)
+        return command.step(legs, W, mu, K, s, cmd, tonic=osc.tonic + u)
     legs = Controller(osc=osc.replace(tonic=osc.tonic + u), reading=reading, feet=feet)
     s, _, q = legs.step(W, mu, s)
     return s, q
 
 
+def _cycles(cycle, W, mu, G, s, senses, eps=None, K=None, cmd=None):
+    """:func:`feedback_step` (``cycle``, its constants bound) over the batch."""
+    return jax.vmap(cycle)(W, mu, G, s, senses, eps, K, cmd)
+
+
 def closed_loop(impl: str, env_cfg: humanoid.HumanoidConfig, W, mu, G, qpos0, qvel0,
                 n_steps: int, osc: oscillator.OscillatorParams,
                 disturbances: tuple[Disturbance, ...] | None = None,
-                draw=None, max_latency: int = 0):  # fmt: skip
-    """Walks with sensory feedback: ``obs[B, T, 14]`` (module docstring).
+                draw=None, max_latency: int = 0, K=None,
+                commands=None):  # fmt: skip
+    """Walks with sensory feedback: ``obs[B, T, 15]`` (module docstring).
 
     Args:
       impl: ``"c"`` (MuJoCo C, a host call per cycle), else MJX (``"mjx"``).
@@ -1080,7 +1095,10 @@ def closed_loop(impl: str, env_cfg: humanoid.HumanoidConfig, W, mu, G, qpos0, qv
         function ``draw -> K disturbances`` (walk i taking number i % K),
         looked up when the walks run (:func:`drawn_arrays`), whose latencies
         are at most ``max_latency`` cycles.
+      K, commands: steering (``cpgevo.body.steer``): command gains ``[B, 4]``
+        and each walk's commands ``[B, T, 2]``; None: no commands.
     """
+    steer = {} if K is None else {"K": K, "commands": commands}
     with jax.ensure_compile_time_eval():  # built once, outside any trace
         e = env(env_cfg)
         cphys = c_physics(env_cfg) if impl == "c" else None
@@ -1091,11 +1109,12 @@ def closed_loop(impl: str, env_cfg: humanoid.HumanoidConfig, W, mu, G, qpos0, qv
             return tile_disturbances(fn(d), b)
 
         return _disturbed_loop(impl, e, cphys, env_cfg, W, mu, G, qpos0, qvel0,
-                               n_steps, osc, dists_of, draw, max_latency)  # fmt: skip
+                               n_steps, osc, dists_of, draw, max_latency,
+                               **steer)  # fmt: skip
     dists = _as_disturbances(disturbances, b)
     if dists is not None:
         return _disturbed_loop(impl, e, cphys, env_cfg, W, mu, G, qpos0, qvel0,
-                               n_steps, osc, dists)  # fmt: skip
+                               n_steps, osc, dists, **steer)  # fmt: skip
 
     cycle = functools.partial(feedback_step, osc, env_cfg.reading, e.feet)
 
@@ -1123,19 +1142,20 @@ def closed_loop(impl: str, env_cfg: humanoid.HumanoidConfig, W, mu, G, qpos0, qv
 
         physics = jax.vmap(physics_one)
 
-    def body(carry, _):
+    def body(carry, cmd):
         phys, s, senses = carry
-        s, q = jax.vmap(cycle)(W, mu, G, s, senses)
+        s, q = _cycles(cycle, W, mu, G, s, senses, None, K, cmd)
         phys, obs, senses = physics(phys, q)
         return (phys, s, senses), obs
 
-    obs = jax.lax.scan(body, (phys0, osc0, senses0), None, length=n_steps)[1]
+    xs = None if K is None else jnp.swapaxes(commands, 0, 1)
+    obs = jax.lax.scan(body, (phys0, osc0, senses0), xs, length=n_steps)[1]
     return jnp.swapaxes(obs, 0, 1)
 
 
 def _disturbed_loop(impl: str, e: humanoid.HumanoidEnv, cphys, env_cfg, W, mu, G,
                     qpos0, qvel0, n_steps: int, osc, dists, draw=None,
-                    max_latency: int = 0):  # fmt: skip
+                    max_latency: int = 0, K=None, commands=None):  # fmt: skip
     """:func:`closed_loop` with a :class:`Disturbance` per walk (``dists``
     a tuple of B, or with a traced ``draw`` a host function of it)."""
     b = W.shape[0]
@@ -1181,13 +1201,15 @@ def _disturbed_loop(impl: str, e: humanoid.HumanoidEnv, cphys, env_cfg, W, mu, G
     queue0 = jnp.broadcast_to(stand, (b, depth + 1, 12))
     rows, lat = jnp.arange(b), jnp.asarray(lat)
 
-    def body(carry, eps):
+    def body(carry, xs):
         phys, s, senses, queue = carry
-        s, q = jax.vmap(cycle)(W, mu, G, s, senses, eps)
+        eps, cmd = xs
+        s, q = _cycles(cycle, W, mu, G, s, senses, eps, K, cmd)
         queue = jnp.concatenate([q[:, None], queue[:, :-1]], axis=1)
         phys, obs, senses = physics(phys, queue[rows, lat])
         return (phys, s, senses, queue), obs
 
     carry0 = (phys0, osc0, senses0, queue0)
-    obs = jax.lax.scan(body, carry0, jnp.asarray(noise))[1]
+    cmds = None if K is None else jnp.swapaxes(commands, 0, 1)
+    obs = jax.lax.scan(body, carry0, (jnp.asarray(noise), cmds))[1]
     return jnp.swapaxes(obs, 0, 1)

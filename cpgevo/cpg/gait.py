@@ -292,7 +292,13 @@ def leg_targets(
       ``q[..., 12]`` in ``LEG_JOINT_NAMES`` order, in the model's joint
       coordinates (rad), limits applied.
     """
-    theta = oscillator_angles(y, mu, reading_)
+    return angle_targets(oscillator_angles(y, mu, reading_), feet)
+
+
+def angle_targets(theta, feet: FootGeometry | None = None):
+    """Eqs. (4)-(6) from the angles on: ``theta[..., 6]`` (``THETA_NAMES``,
+    what :func:`oscillator_angles` returns) to the 12 leg joint targets, as
+    :func:`leg_targets` (limits, foot-flat ankles, the crossing rule)."""
     l_pitch, l_roll, l_knee = _leg(theta[..., 0], theta[..., 1], theta[..., 4])
     # Mirror for the right leg: its roll joint turns the other way (docstring).
     r_pitch, r_roll, r_knee = _leg(theta[..., 2], -theta[..., 3], theta[..., 5])

@@ -189,7 +189,8 @@ def load_gait(path) -> tuple[np.ndarray, str | None]:
     """``(genes[53], feedback)``: a genes file's gait and, for the
     ``best.json`` of a run with sensory feedback, the feedback spec with its
     evolved gains set (``cpgevo.body.feedback``; None otherwise). Such a file has
-    ``53 + feedback_genes`` genes."""
+    ``53 + feedback_genes (+ command_genes)`` genes; a steering run's command
+    gains are not returned (its gait at the neutral command, ``cpgevo.cpg.command``)."""
     p = Path(path)
     if not p.is_file():
         raise MissingPathError(f"genes file not found: {path}")
@@ -201,11 +202,14 @@ def load_gait(path) -> tuple[np.ndarray, str | None]:
     if isinstance(data, dict):
         if "genes" not in data:
             raise InputFileError(f"{path}: a JSON object needs a 'genes' key")
-        spec, extra = data.get("feedback"), data.get("feedback_genes", 0)
+        spec = data.get("feedback")
         if spec is not None and not isinstance(spec, str):
             raise InputFileError(f"{path}: 'feedback' must be a string")
-        if not (isinstance(extra, int) and not isinstance(extra, bool) and extra >= 0):
-            raise InputFileError(f"{path}: 'feedback_genes' must be an integer >= 0")
+        for key in ("feedback_genes", "command_genes"):
+            n = data.get(key, 0)
+            if not (isinstance(n, int) and not isinstance(n, bool) and n >= 0):
+                raise InputFileError(f"{path}: '{key}' must be an integer >= 0")
+            extra += n
         data = data["genes"]
     if not isinstance(data, list) or not all(
         isinstance(v, int | float) and not isinstance(v, bool) for v in data

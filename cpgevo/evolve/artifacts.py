@@ -65,7 +65,7 @@ def write_results(
         fit = one["fitness"]
         b = int(np.argmin(fit))
         genes = one["genes"][b]
-        gait_genes, fb = feedback.split(genes, m.cfg.physics.feedback_config)
+        gait_genes, fb, K = split_genes(genes, m.cfg.physics)
         W, mu = genome.decode(jnp.asarray(gait_genes))
         best = {
             "generation": int(one["generation"]),
@@ -75,6 +75,7 @@ def write_results(
             "W": np.asarray(W).tolist(),
             "mu": np.asarray(mu).tolist(),
             **_feedback_record(fb, m.cfg.physics.n_feedback_genes),
+            **_command_record(K, m.cfg.physics),
             "robot": robot_record(m.cfg.fitness),
             "snapshots": [
                 {
@@ -123,6 +124,33 @@ def describe_check(c: dict) -> str:
         f"perturbed starts ({p['joint_noise_rad']:g} rad) stay up {p['seconds']:g} s"
         + speeds
     )
+
+
+def split_genes(genes, physics):
+    """A run's genome -> ``(gait genes[53], feedback with its gains set,
+    command gains[4] or None)`` (the layout: 53, feedback gains, command gains)."""
+    from cpgevo.body import steer
+
+    genes, K = steer.split(genes, physics)
+    gait_genes, fb = feedback.split(genes, physics.feedback_config)
+    return gait_genes, fb, K
+
+
+def _command_record(K, physics) -> dict:
+    """best.json's command keys of a steering run (``cpgevo steer``)."""
+    if K is None:
+        return {}
+    from cpgevo.cpg import command
+
+    return {
+        "command_genes": command.N_GENES,
+        "commands": {
+            **dict(zip(command.GENE_NAMES, map(float, K), strict=True)),
+            "v_ref": command.V_REF,
+            "speed_range": list(physics.speed_range),
+            "turn_range": list(physics.turn_range),
+        },
+    }
 
 
 def _feedback_record(fb, n_evolved: int) -> dict:
@@ -176,7 +204,7 @@ def check_run(
     genes = data.get("genes") if isinstance(data, dict) else None
     if not isinstance(genes, list):
         raise InputFileError(f"{best} has no genes")
-    gait_genes, fb = feedback.split(genes, cfg.physics.feedback_config)
+    gait_genes, fb, _ = split_genes(genes, cfg.physics)
     fconfig = cfg.fitness
     if model is not None or joint_map is not None:
         fconfig = dataclasses.replace(

@@ -149,18 +149,47 @@ class RunConfig:
         (``[physics] feedback``, beyond the paper)."""
         from cpgevo.cpg import genome
 
-        extra = 0 if self.physics is None else self.physics.n_feedback_genes
-        return genome.N_GENES + extra
+        if self.physics is None:
+            return genome.N_GENES
+        p = self.physics
+        return genome.N_GENES + p.n_feedback_genes + p.n_command_genes
+
+    def gene_start(self):
+        """``start[G]`` float32: where the genes after the 53 start when a run
+        is seeded from one without them (``--init-from``): 0 for each evolved
+        feedback gain (the source's gait walks as it did), then
+        ``command.GENE_START`` for a steering run's command gains. The 53
+        are NaN (always the source's)."""
+        import numpy as np
+
+        from cpgevo.cpg import command, genome
+
+        p = self.physics
+        n_fb = 0 if p is None else p.n_feedback_genes
+        n_cmd = 0 if p is None else p.n_command_genes
+        return np.concatenate([
+            np.full(genome.N_GENES, np.nan), np.zeros(n_fb),
+            np.asarray(command.GENE_START)[:n_cmd],
+        ]).astype(np.float32)  # fmt: skip
 
     def gene_bounds(self):
         """``(low[G], high[G])`` float32: ``bounds`` for the 53, then
-        ``[0, physics.feedback_gain_max]`` for each evolved feedback gain."""
+        ``[0, physics.feedback_gain_max]`` for each evolved feedback gain,
+        then ``[command.GENE_MIN, command.GENE_MAX]`` for a steering run's command
+        gains."""
         import numpy as np
 
-        extra = self.n_genes - len(self.bounds.low())
-        gmax = 0.0 if extra == 0 else self.physics.feedback_gain_max
-        low = np.concatenate([self.bounds.low(), np.zeros(extra, np.float32)])
-        high = np.concatenate([self.bounds.high(), np.full(extra, gmax, np.float32)])
+        from cpgevo.cpg import command
+
+        p = self.physics
+        n_fb = 0 if p is None else p.n_feedback_genes
+        n_cmd = 0 if p is None else p.n_command_genes
+        gmax = 0.0 if n_fb == 0 else p.feedback_gain_max
+        cmax = np.asarray(command.GENE_MAX, np.float32)[:n_cmd]
+        cmin = np.asarray(command.GENE_MIN, np.float32)[:n_cmd]
+        low = np.concatenate([self.bounds.low(), np.zeros(n_fb, np.float32), cmin])
+        fb_high = np.full(n_fb, gmax, np.float32)
+        high = np.concatenate([self.bounds.high(), fb_high, cmax])
         return low.astype(np.float32), high.astype(np.float32)
 
 
@@ -461,6 +490,11 @@ def validate(cfg: RunConfig) -> RunConfig:
     _validate_clearance(cfg.fitness)
     ph = cfg.physics
     if ph is not None and ph.three_d:
+        from cpgevo.body import fitness3d
+
+        # The physics options (the model's own where the run sets none) must
+        # fit the control cycle: one line now, not inside the first walk.
+        fitness3d.env_config(cfg.fitness).resolved()
         warmup = cfg.fitness.warmup_steps
         _check(
             ph.n_steps > warmup,

@@ -589,6 +589,7 @@ def preflight(
             cfg.gene_bounds(),
             cfg.evolution.seed,
             log=log if multihost.is_primary() else None,
+            start=cfg.gene_start(),
         )
         multihost.check_same("seed populations", seed_record)
         if multihost.is_primary():
@@ -842,6 +843,7 @@ def resume(
                     new.gene_bounds(),
                     new.evolution.seed,
                     log=log if multihost.is_primary() else None,
+                    start=new.gene_start(),
                 )
         return _drive(
             run_dir,

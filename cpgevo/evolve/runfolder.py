@@ -39,7 +39,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import cpgevo
-from cpgevo.cpg import genome
+from cpgevo.cpg import command, genome
 from cpgevo.errors import CheckpointError, ConfigError, MissingPathError
 from cpgevo.evolve import checkpoint, config, multihost, ssga, strategy
 
@@ -92,13 +92,20 @@ def read_json(path: Path) -> Any:
 
 def config_record(kind: str, cfg: config.RunConfig, extra=None) -> dict:
     """What ``config.json`` holds: kind ("run", "sweep", "sweep-member"), the
-    versions, the config and ``extra`` (a sweep's runs, a member's sweep)."""
+    versions, the config, a 3-D run's physics options and where each comes
+    from, and ``extra`` (a sweep's runs, a member's sweep)."""
     record = {
         "kind": kind,
         "cpgevo_version": cpgevo.__version__,
         "layout_version": checkpoint.LAYOUT_VERSION,
         "config": config.to_dict(cfg),
     }
+    if cfg.physics is not None and cfg.physics.three_d:
+        from cpgevo.body import fitness3d
+
+        # Which physics options the walks use: the run's, the model's own or
+        # the project's (humanoid.HumanoidConfig.options_record).
+        record["physics_options"] = fitness3d.env_config(cfg.fitness).options_record()
     record.update(extra or {})
     return record
 
@@ -467,8 +474,9 @@ def read_population(run_dir: Path) -> Population | None:
 
 
 def seed_population(
-    src: Path, n: int, bounds, seed: int, log: Callable[[str], None] | None = None
-) -> tuple[np.ndarray, dict[str, Any]]:
+    src: Path, n: int, bounds, seed: int, log: Callable[[str], None] | None = None,
+    start=None,
+) -> tuple[np.ndarray, dict[str, Any]]:  # fmt: skip
     """The ``n`` best genomes of run folder ``src``'s newest good checkpoint
     (``--init-from``), best first, and what ``config.json`` records of them.
 
@@ -477,7 +485,10 @@ def seed_population(
     drawn uniformly within the bounds (``genome.sample_in`` with a key from
     ``seed``). A source of 53 genes seeds a run with evolved feedback gains
     (G > 53): its gaits are taken with every gain at 0 (each walks as it did,
-    open loop; mutation moves the gains from there); a source with gains
+    open loop; mutation moves the gains from there), or at ``start[53:]``
+    (``RunConfig.gene_start``: a steering run's command gains start at
+    ``command.GENE_START``, which leave the gait at the neutral command as it
+    was); a source with gains
     seeds a run without them by its 53 gait genes. The
     source must be a single run (a sweep's runs share one stacked
     checkpoint: seed from one run). Newer checkpoints that do not verify
@@ -508,7 +519,11 @@ def seed_population(
         raise ConfigError(f"--init-from: {src} has no checkpoint to seed from")
     gen, genes, fit = pop.generation, pop.genes, pop.fitness
     g_src = genes.shape[1] if genes.ndim == 2 else -1
-    fits = g_src == g_run or (min(g_src, g_run) == genome.N_GENES)
+    # 53 seeds any run and any run seeds 53; a run with feedback gains seeds
+    # the same run with command gains too (these start at 0).
+    fits = g_src == g_run or min(g_src, g_run) == genome.N_GENES or (
+        g_run - g_src == command.N_GENES and g_src > genome.N_GENES
+    )
     if genes.ndim != 2 or not fits or fit.shape != (genes.shape[0],):
         raise ConfigError(
             f"--init-from: {src}'s genomes have shape {list(genes.shape)}; this "
@@ -517,8 +532,9 @@ def seed_population(
     order = np.argsort(fit, kind="stable")
     take = min(n, len(genes))
     out = genes[order[:take], : min(g_src, g_run)]
-    if g_run > g_src:  # the feedback gains start at 0: the source's gaits
-        out = np.concatenate([out, np.zeros((take, g_run - g_src), np.float32)], axis=1)
+    if g_run > g_src:  # the new genes start at ``start`` (0 without it)
+        pad = np.zeros(g_run - g_src, np.float32) if start is None else start[g_src:]
+        out = np.concatenate([out, np.broadcast_to(pad, (take, g_run - g_src))], axis=1)
     if take < n:
         fill = genome.sample_in(jax.random.key(seed), n - take, low, high)
         out = np.concatenate([out, np.asarray(fill, np.float32)])

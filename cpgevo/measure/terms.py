@@ -64,6 +64,9 @@ class WalkSettings:
     double_support_height: float = DOUBLE_SUPPORT_HEIGHT
     model: str = ""
     joint_map: str = ""
+    timestep: float = 0.0
+    iterations: int = 0
+    ls_iterations: int = 0
 
     def __post_init__(self):
         check_settings(self.reading, self.foot_clearance, self.zmp_filter_hz,
@@ -133,6 +136,9 @@ class FitnessConfig:
       model, joint_map: the robot walked (beyond the paper): an MJCF file and
         its joint map (``cpgevo.model.jointmap``, docs/robots.md); ``""`` for
         the package's robot, and for the model's own map (or none).
+      timestep, iterations, ls_iterations: the 3-D walks' physics step (s)
+        and CG solver and line-search iterations; 0 (the default) for the
+        model's own ``<option>`` (``humanoid.HumanoidConfig.resolved``).
     """
 
     n_steps: int = 500
@@ -144,6 +150,9 @@ class FitnessConfig:
     double_support_height: float = DOUBLE_SUPPORT_HEIGHT
     model: str = ""
     joint_map: str = ""
+    timestep: float = 0.0
+    iterations: int = 0
+    ls_iterations: int = 0
 
     def __post_init__(self):
         for name in ("n_steps", "warmup_steps"):
@@ -160,6 +169,15 @@ class FitnessConfig:
             raise ConfigError(
                 f"fitness.warmup_steps must be >= 0, got {self.warmup_steps}"
             )
+        if not (np.isfinite(self.timestep) and self.timestep >= 0):
+            raise ConfigError(f"fitness.timestep must be >= 0 s, got {self.timestep}")
+        for name in ("iterations", "ls_iterations"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < 0:
+                raise ConfigError(
+                    f"fitness.{name} must be an integer >= 0 (0: the model's own), "
+                    f"got {value!r}"
+                )
         try:
             self.walk  # noqa: B018  (validates the walk settings)
         except ConfigError as err:

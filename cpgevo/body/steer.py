@@ -1,0 +1,296 @@
+"""Steering the 3-D walk with speed and yaw-rate commands (beyond the paper).
+
+How a command enters one control cycle is ``cpgevo.cpg.command``'s (four
+gains, genes after the 53 and any evolved feedback gains). This module is
+the 3-D side: the command schedules of a steering run's walks
+(:func:`schedules`), how a walk's tracking is measured and scored
+(:func:`tracking`, used by ``fitness3d.score_walk``), the servo targets of
+a genome under a known schedule (:func:`rollout`: open loop, like the
+paper's gait, so MuJoCo C walks them in one ``mujoco.rollout``), and
+:class:`Steerer`, the host-side walk in MuJoCo C whose commands are chosen
+cycle by cycle (``cpgevo steer``: fixed commands, a time table, a heading
+to hold, waypoints to follow).
+
+A schedule splits a walk of S s into ``physics.command_segments`` equal
+segments, each with one command ``(v, w)``: segment 0 the neutral command
+``(command.V_REF, 0)`` (the robot starts from standing on the gait it was
+seeded with), the others uniform in ``speed_range`` x ``turn_range`` from one
+NumPy stream ``[COMMAND_STREAM, seed(, draw)]``, so every genome of a draw
+walks the same schedules (common random numbers, like the starts).
+
+Tracking, per segment, after its first ``command_settle`` s: the measured
+yaw rate is the trunk's heading change (``walk3d.OBS``'s ``yaw``, unwrapped)
+over the scored window, the measured speed the CoM's path along the heading
+(each cycle's displacement projected on that cycle's heading, summed) over
+the window's length: on a curve this is the arc, not the chord. A walk's
+tracking error is the mean over segments of::
+
+    (min(|dv| / SPEED_TOL, ERROR_CAP) + min(|dw| / TURN_TOL, ERROR_CAP)) / 2
+
+a segment not finished before the fall counting ``ERROR_CAP`` (the worst).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from cpgevo.body import feedback, humanoid, walk3d
+from cpgevo.body.physics import PhysicsConfig
+from cpgevo.cpg import command, genome, oscillator
+from cpgevo.cpg.controller import Controller
+from cpgevo.errors import ConfigError
+
+DT = oscillator.CONTROL_PERIOD_S
+SPEED_TOL = 0.1  # m/s: the unit of a speed error in the score
+TURN_TOL = 0.3  # rad/s: the unit of a yaw-rate error in the score
+# Each normalised error is capped here, and a segment the robot falls in (or
+# after) scores it: far enough above standing still (a mean speed error of
+# about 1.2 units over the default ranges) that a gait walking at any fixed
+# speed scores better than one that stands (a cap of 1 did not: measured, a
+# steering run from a walking gait converged to standing in 10 generations).
+ERROR_CAP = 2.0
+COMMAND_STREAM = 0xC0DE
+
+
+# -- schedules ----------------------------------------------------------------
+
+
+@functools.lru_cache(maxsize=64)
+def schedules(physics: PhysicsConfig, seed: int, draw: int = 0) -> np.ndarray:
+    """The K walks' commands ``[K, T, 2]`` (float32; v m/s, w rad/s) of a
+    run's draw (module docstring)."""
+    k, t, n = physics.starts, physics.n_steps, physics.command_segments
+    extra = [draw] * (draw > 0)
+    rng = np.random.default_rng([COMMAND_STREAM, seed] + extra)
+    u = rng.random((k, n, 2))
+    (v0, v1), (w0, w1) = physics.speed_range, physics.turn_range
+    seg = np.stack([v0 + (v1 - v0) * u[..., 0], w0 + (w1 - w0) * u[..., 1]], -1)
+    seg[:, 0] = (command.V_REF, 0.0)
+    return np.repeat(seg, _segment_length(physics), axis=1)[:, :t].astype(np.float32)
+
+
+def _segment_length(physics: PhysicsConfig) -> int:
+    return -(-physics.n_steps // physics.command_segments)  # ceil
+
+
+def windows(physics: PhysicsConfig) -> list[tuple[int, int]]:
+    """The scored ``(first, last)`` control-cycle indices of each segment."""
+    length, t = _segment_length(physics), physics.n_steps
+    settle = int(round(physics.command_settle / DT))
+    out = []
+    for j in range(physics.command_segments):
+        a, b = j * length + settle, min((j + 1) * length, t) - 1
+        out.append((min(a, b - 1), b))
+    return out
+
+
+def drawn_schedules(physics: PhysicsConfig, seed: int, draw):
+    """:func:`schedules` of a traced ``draw`` (from a host callback)."""
+    shape = jax.ShapeDtypeStruct((physics.starts, physics.n_steps, 2), jnp.float32)
+
+    def host(d):
+        s = schedules(physics, seed, walk3d.draw_of(d))
+        return np.broadcast_to(s, np.shape(d) + s.shape).copy()
+
+    return jax.pure_callback(host, shape, draw, vmap_method="broadcast_all")
+
+
+# -- measuring ----------------------------------------------------------------
+
+
+def unwrap(yaw):
+    """A heading trace ``[..., T]`` without its 2 pi jumps (JAX or NumPy)."""
+    xp = jnp if isinstance(yaw, jax.Array) else np
+    d = xp.diff(yaw, axis=-1)
+    d = (d + np.pi) % (2 * np.pi) - np.pi
+    zero = xp.zeros_like(yaw[..., :1])
+    return yaw[..., :1] + xp.concatenate([zero, xp.cumsum(d, axis=-1)], axis=-1)
+
+
+def measure(obs, win: tuple[int, int]):
+    """``(speed m/s, yaw rate rad/s)`` of ``obs[T, 15]`` over cycles ``win``
+    (module docstring), JAX or NumPy."""
+    xp = jnp if isinstance(obs, jax.Array) else np
+    a, b = win
+    yaw = unwrap(obs[:, walk3d.YAW])
+    dur = (b - a) * DT
+    rate = (yaw[b] - yaw[a]) / dur
+    h = 0.5 * (yaw[a:b] + yaw[a + 1 : b + 1])  # each step's heading
+    d = obs[a + 1 : b + 1, 5:7] - obs[a:b, 5:7]
+    return xp.sum(d[:, 0] * xp.cos(h) + d[:, 1] * xp.sin(h)) / dur, rate
+
+
+def tracking(obs, cmd, first, physics: PhysicsConfig):
+    """A walk's tracking: ``(error, speed_error, turn_error)``: the score in
+    [0, ERROR_CAP] (module docstring) and the mean absolute speed (m/s) and yaw-rate
+    (rad/s) errors over the segments finished before cycle ``first`` (the
+    fall; 0 when it falls in the first segment, whose score is then the cap)."""
+    errs, ev, ew, ok = [], [], [], []
+    for win in windows(physics):
+        v, w = measure(obs, win)
+        dv, dw = jnp.abs(v - cmd[win[1], 0]), jnp.abs(w - cmd[win[1], 1])
+        done = jnp.asarray(win[1] < first)
+        cap = ERROR_CAP
+        e = 0.5 * (jnp.minimum(dv / SPEED_TOL, cap) + jnp.minimum(dw / TURN_TOL, cap))
+        errs.append(jnp.where(done, e, cap))
+        ev.append(jnp.where(done, dv, 0.0))
+        ew.append(jnp.where(done, dw, 0.0))
+        ok.append(done.astype(jnp.float32))
+    n_ok = jnp.maximum(sum(ok), 1.0)
+    return jnp.mean(jnp.stack(errs)), sum(ev) / n_ok, sum(ew) / n_ok
+
+
+# -- commanded walks --------------------------------------------------------------
+
+
+def rollout(controller: Controller, W, mu, K, cmds):
+    """Servo targets ``q[T, 12]`` of one genome under commands ``cmds[T, 2]``
+    (``command.step`` each cycle from the oscillator's start state)."""
+
+    def body(s, c):
+        return command.step(controller, W, mu, K, s, c)
+
+    return jax.lax.scan(body, oscillator.default_state(), cmds)[1]
+
+
+def rollout_genes(controller: Controller, genes, cmds):
+    """Targets ``[N, K, T, 12]`` of ``genes[N, 53 + 4]`` (gait, then command
+    gains), each under every schedule ``cmds[K, T, 2]`` (``lax.map`` over the
+    genomes and the schedules, as ``Controller.rollout_genes``: a vmap lets
+    XLA vectorise differently, 1 ulp from the gait's own targets at the
+    neutral command; tested bit for bit)."""
+
+    def one(g):
+        W, mu = genome.decode(g[: genome.N_GENES])
+        K = command.gains(g)
+        return jax.lax.map(lambda c: rollout(controller, W, mu, K, c), cmds)
+
+    return jax.lax.map(one, genes)
+
+
+def split(genes, physics: PhysicsConfig):
+    """A steering run's genome ``[53 + E + 4]`` -> ``(genes[53 + E], K[4])``;
+    a genome of a run without commands -> ``(genes, None)``."""
+    genes = np.asarray(genes, np.float32).reshape(-1)
+    if not physics.commands:
+        return genes, None
+    return genes[: -command.N_GENES], np.asarray(command.gains(genes))
+
+
+# -- steering in MuJoCo C, cycle by cycle ---------------------------------------------
+
+
+@dataclasses.dataclass
+class Steerer:
+    """``B`` robots walking a gait in MuJoCo C (float64) whose commands are
+    chosen each control cycle: :meth:`step` takes ``cmd[B, 2]`` (v m/s, w
+    rad/s) and returns the cycle's observations ``obs[B, 15]``
+    (``walk3d.OBS``). The oscillator (with the gait's feedback, if any) runs
+    in JAX, float32, one jitted call per cycle; what a user's own controller
+    calls between cycles.
+
+    Attributes:
+      genes: the gait's 53 genes.
+      K: its command gains ``[4]`` (zeros: commands do nothing).
+      fb: its feedback (``feedback.FeedbackConfig`` with every gain set), or None.
+      cfg: the humanoid settings (robot, physics options, reading).
+      qpos0, qvel0: the starts ``[B, nq]``, ``[B, nv]`` (``humanoid.starts``),
+        rounded to float32 as every walk of the evaluator starts.
+      disturbances: one ``walk3d.Disturbance`` per robot (pushes, model
+        variations; its latency and IMU noise are not applied here), or None.
+    """
+
+    genes: np.ndarray
+    K: np.ndarray
+    fb: feedback.FeedbackConfig | None
+    cfg: humanoid.HumanoidConfig
+    qpos0: np.ndarray
+    qvel0: np.ndarray
+    disturbances: tuple | None = None
+
+    def __post_init__(self):
+        e = walk3d.env(self.cfg)
+        self.cphys = walk3d.c_physics(self.cfg)
+        r = e.robot
+        W, mu = genome.decode(jnp.asarray(np.asarray(self.genes, np.float32)[:53]))
+        fb = (
+            self.fb if self.fb is not None and self.fb.on else feedback.FeedbackConfig()
+        )
+        G = jnp.asarray(feedback.matrix(fb, r, self.cfg.reading))
+        K = jnp.asarray(np.asarray(self.K, np.float32))
+        osc, reading, feet = e.osc_params, self.cfg.reading, e.feet
+
+        @jax.jit
+        def cycle(s, senses, cmd):
+            def one(s, se, c):
+                return walk3d.feedback_step(
+                    osc, reading, feet, W, mu, G, s, se, K=K, cmd=c
+                )
+
+            return jax.vmap(one)(s, senses, cmd)
+
+        self._cycle = cycle
+        q0 = np.asarray(self.qpos0, np.float32).astype(np.float64)
+        v0 = np.asarray(self.qvel0, np.float32).astype(np.float64)
+        self.n = len(q0)
+        self._state, senses = self.cphys.start(q0, v0)
+        self._senses = jnp.asarray(senses)
+        self._osc = jax.tree.map(
+            lambda x: jnp.broadcast_to(x, (self.n,) + jnp.shape(x)),
+            oscillator.default_state(),
+        )
+        self.nq = r.mj_model.nq
+        self.t = 0
+
+    def step(self, cmd) -> np.ndarray:
+        """One 0.01 s cycle with commands ``cmd[B, 2]``: ``obs[B, 15]``."""
+        cmd = jnp.asarray(np.broadcast_to(cmd, (self.n, 2)), jnp.float32)
+        self._osc, q = self._cycle(self._osc, self._senses, cmd)
+        self._state, obs, senses = self.cphys.step(
+            self._state, np.asarray(q), self.disturbances
+        )
+        self._senses = jnp.asarray(senses)
+        self.t += 1
+        return obs
+
+    @property
+    def qpos(self) -> np.ndarray:
+        """The robots' ``qpos[B, nq]`` now (float64)."""
+        return self._state[:, 1 : 1 + self.nq].copy()
+
+    def fallen(self, obs) -> np.ndarray:
+        """``[B]`` bool: the robots fallen in ``obs[B, 15]``."""
+        return np.asarray(
+            humanoid.fallen(
+                obs[:, 4], obs[:, 2], np.all(np.isfinite(obs), -1), self.cfg
+            )
+        )
+
+
+def heading_command(target: float, heading: float, gain: float, w_max: float) -> float:
+    """The proportional heading controller: yaw rate ``gain * error`` (the
+    error wrapped to (-pi, pi], > 0 when the target is to the left), capped
+    at ``w_max``."""
+    err = (target - heading + np.pi) % (2 * np.pi) - np.pi
+    return float(np.clip(gain * err, -w_max, w_max))
+
+
+def check_commands(v, w, physics: PhysicsConfig | None) -> None:
+    """Commands finite and, for a steering run, inside its evolved ranges."""
+    if physics is None or not physics.commands:
+        command.check(v, w)
+        return
+    command.check(v, w, physics.speed_range, physics.turn_range)
+
+
+def require_commands(physics: PhysicsConfig, run_dir) -> None:
+    if not physics.commands:
+        raise ConfigError(
+            f"{run_dir} was not evolved with commands ([physics] commands = true): "
+            "its gait has one speed and one direction"
+        )

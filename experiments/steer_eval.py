@@ -1,0 +1,153 @@
+"""The steering targets of a steering run (docs/results.md, "Steering"; beyond
+the paper): MuJoCo C (float64), 20 s walks from unseen perturbed starts
+(0.02 rad on every joint, the check's stream), measured over 5 s windows
+after 2 s of settling (cpgevo.analysis.steer_run).
+
+1. speed: commands 0.05, 0.10, 0.15, 0.20 m/s (no turn), 32 starts each;
+   within +-0.03 m/s, stays up, heading drift;
+2. yaw rate: -0.3 .. +0.3 rad/s in 0.1 steps at 0.1 m/s, 32 starts each;
+   within +-0.1 rad/s;
+3. waypoints: a 1 m square to the left at 0.1 m/s from 8 starts (90 s at
+   most): each corner within 0.15 m, closed without a fall.
+
+    python experiments/steer_eval.py runs/steer_0 [--starts 32] [--out DIR]
+
+Writes steer_eval.json and steer_eval.md in --out (default RUN_DIR). With
+--fixed, RUN is any 3-D run and its gait walks with every command gain at 0
+(the fixed gait: one speed, one direction), for comparison.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from cpgevo.analysis import steer_run
+
+SPEEDS = (0.05, 0.10, 0.15, 0.20)
+TURNS = (-0.3, -0.2, -0.1, 0.0, 0.1, 0.2, 0.3)
+SPEED_TOL, TURN_TOL = 0.03, 0.1
+
+
+def _group(gait, plan, seconds, starts, seed):
+    trace = steer_run.walk(gait, plan, seconds, starts, 0.02, seed, keep_qpos=False)
+    return steer_run.measure(trace, seconds)
+
+
+def _row(name, cmd, m, key, tol):
+    robots = m["robots"]
+    wins = [w for r in robots for w in r["windows"]]
+    got = [w[key] for w in wins]
+    within = [abs(w[key] - w[key + "_cmd"]) <= tol for w in wins]
+    up = [r for r in robots if r["fell_s"] is None]
+    return {
+        "name": name,
+        "command": cmd,
+        "stay_up": len(up),
+        "robots": len(robots),
+        "windows": len(wins),
+        "within": int(sum(within)),
+        "measured_mean": float(np.mean(got)) if got else None,
+        "measured_min": float(np.min(got)) if got else None,
+        "measured_max": float(np.max(got)) if got else None,
+        "heading_drift_deg_max": max(
+            (abs(r["heading_drift_deg"]) for r in up), default=None
+        ),
+    }
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("run", help="a finished steering run folder")
+    p.add_argument("--starts", type=int, default=32)
+    p.add_argument("--square-starts", type=int, default=8)
+    p.add_argument("--seconds", type=float, default=20.0)
+    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--out")
+    p.add_argument(
+        "--fixed",
+        action="store_true",
+        help="RUN's gait with its command gains at 0 (any 3-D run): "
+        "the fixed gait, for comparison",
+    )
+    a = p.parse_args(argv)
+    t0 = time.perf_counter()
+    gait = steer_run.load(a.run, fixed=a.fixed)
+    out = Path(a.out or a.run)
+    out.mkdir(parents=True, exist_ok=True)
+    rows = []
+    for v in SPEEDS:
+        plan = steer_run.Plan("fixed", speed=v, turn=0.0)
+        steer_run.check_plan(plan, gait)
+        m = _group(gait, plan, a.seconds, a.starts, a.seed)
+        rows.append(_row("speed", [v, 0.0], m, "speed", SPEED_TOL))
+        print(rows[-1], file=sys.stderr, flush=True)
+    for w in TURNS:
+        plan = steer_run.Plan("fixed", speed=0.1, turn=w)
+        steer_run.check_plan(plan, gait)
+        m = _group(gait, plan, a.seconds, a.starts, a.seed)
+        rows.append(_row("turn", [0.1, w], m, "turn", TURN_TOL))
+        print(rows[-1], file=sys.stderr, flush=True)
+    plan = steer_run.Plan("waypoints", speed=0.1, waypoints=steer_run.square(1.0))
+    trace = steer_run.walk(
+        gait, plan, 90.0, a.square_starts, 0.02, a.seed, keep_qpos=False
+    )
+    sq = steer_run.measure(trace, 90.0)
+    square = {
+        "closed": sq["summary"].get("closed"),
+        "robots": len(sq["robots"]),
+        "closest_m": [r["closest_m"] for r in sq["robots"]],
+        "reached_s": [r["reached_s"] for r in sq["robots"]],
+        "fell_s": [r["fell_s"] for r in sq["robots"]],
+    }
+    rec = {
+        "run": str(a.run),
+        "seconds": a.seconds,
+        "starts": a.starts,
+        "seed": a.seed,
+        "rows": rows,
+        "square": square,
+        "wall_s": time.perf_counter() - t0,
+    }
+    (out / "steer_eval.json").write_text(json.dumps(rec, indent=1) + "\n")
+    lines = [
+        "| test | command (v, w) | stay up | windows within tol "
+        "| measured mean (min..max) | heading drift max |",
+        "|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        mean = (
+            "-"
+            if r["measured_mean"] is None
+            else f"{r['measured_mean']:+.3f} "
+            f"({r['measured_min']:+.3f}..{r['measured_max']:+.3f})"
+        )
+        drift = (
+            "-"
+            if r["heading_drift_deg_max"] is None
+            else f"{r['heading_drift_deg_max']:.0f} deg"
+        )
+        lines.append(
+            f"| {r['name']} | {r['command'][0]:.2f}, {r['command'][1]:+.1f} | "
+            f"{r['stay_up']}/{r['robots']} | {r['within']}/{r['windows']} | {mean} "
+            f"| {drift} |"
+        )
+    worst = [max(c) for c in square["closest_m"]]
+    lines.append("")
+    lines.append(
+        f"square 1 m at 0.1 m/s: closed by {square['closed']} of {square['robots']}; "
+        f"worst closest approach per robot {', '.join(f'{x:.2f}' for x in worst)} m"
+    )
+    (out / "steer_eval.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+    print(f"steer_eval: {rec['wall_s']:.0f} s; {out / 'steer_eval.json'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

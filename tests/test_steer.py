@@ -1,0 +1,344 @@
+"""Steering (beyond the paper): commands through the oscillator and the joint
+gains (cpgevo.cpg.command), the 3-D side (cpgevo.body.steer) and
+``cpgevo steer`` (cpgevo.analysis.steer_run)."""
+
+import json
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from cpgevo import cli
+from cpgevo.body import fitness3d, humanoid, steer, walk3d
+from cpgevo.body.physics import PhysicsConfig
+from cpgevo.cpg import command, gait, genome, oscillator
+from cpgevo.cpg.controller import Controller
+from cpgevo.errors import ConfigError, InputFileError
+from cpgevo.measure import terms as fterms
+
+FIXTURES = Path(__file__).parent / "fixtures"
+NEUTRAL = jnp.asarray([command.V_REF, 0.0], jnp.float32)
+
+
+@pytest.fixture(scope="module")
+def gait3d():
+    """A gait that walks 3-D (tests/fixtures/walking_genome_3d.json)."""
+    data = json.loads((FIXTURES / "walking_genome_3d.json").read_text())
+    return np.asarray(data["genes"], np.float32)[: genome.N_GENES]
+
+
+@pytest.fixture(scope="module")
+def steer_run_dir(tmp_path_factory):
+    """A tiny finished steering run (MuJoCo C, random genomes)."""
+    from cpgevo.evolve import config, evolution
+
+    cfg = config.from_dict(
+        {
+            "preset": "quick3d",
+            "evolution": {"population": 4, "generations": 2, "children": 2, "seed": 3},
+            "run": {
+                "chunk": 1,
+                "checkpoint_every": 2,
+                "log_every": 1,
+                "figures": False,
+            },
+            "fitness": {"warmup_steps": 10},
+            "physics": {
+                "seconds": 2.0,
+                "starts": 2,
+                "impl": "c",
+                "commands": True,
+                "command_segments": 2,
+                "command_settle": 0.2,
+            },
+        }
+    )
+    out = tmp_path_factory.mktemp("steer") / "run"
+    result = evolution.evolve(cfg, out, progress=False, log=lambda s: None)
+    assert result.status == "finished"
+    return out
+
+
+# -- the controller ---------------------------------------------------------------
+
+
+def test_neutral_commands_are_the_gait_bit_for_bit(walking_genes):
+    """With (v_ref, 0) any gains give Controller.step's targets and states."""
+    W, mu = genome.decode(jnp.asarray(walking_genes))
+    legs = Controller()
+    K = jnp.asarray([7.0, 3.0, -1.5, 4.0], jnp.float32)
+    step = jax.jit(lambda s: legs.step(W, mu, s))
+    cstep = jax.jit(lambda s: command.step(legs, W, mu, K, s, NEUTRAL))
+    a = b = oscillator.default_state()
+    for _ in range(300):
+        a, _, qa = step(a)
+        b, qb = cstep(b)
+        assert np.array_equal(np.asarray(qa), np.asarray(qb))
+    assert np.array_equal(np.asarray(a.x), np.asarray(b.x))
+    assert np.array_equal(np.asarray(a.v), np.asarray(b.v))
+
+
+def test_neutral_schedules_give_the_gaits_targets(walking_genes):
+    """The evaluator's commanded rollout with neutral commands (any gains)
+    is the open loop's Controller.rollout_genes, bit for bit."""
+    legs = Controller()
+    genes = np.stack([walking_genes, genome.paper_genome()]).astype(np.float32)
+    K = np.array([[5.0, 2.0, 1.0, 3.0], [0.0, 0.0, 0.0, 0.0]], np.float32)
+    cmds = jnp.broadcast_to(NEUTRAL, (3, 120, 2))
+    got = steer.rollout_genes(legs, jnp.asarray(np.hstack([genes, K])), cmds)
+    want = legs.rollout_genes(jnp.asarray(genes), 120)
+    for k in range(3):
+        assert np.array_equal(np.asarray(got[:, k]), np.asarray(want))
+
+
+def test_a_command_changes_the_cycle_as_documented(walking_genes):
+    """Pace: the oscillator's dt times 1 + K1 dv; stride: hip pitch and knee
+    angles times 1 + K0 dv, the hip pitches times 1 -+ K2 w; hip yaw K3 w
+    times its leg's hip pitch target."""
+    W, mu = genome.decode(jnp.asarray(walking_genes))
+    legs = Controller()
+    K = jnp.asarray([2.0, 1.0, 0.5, 1.0], jnp.float32)
+    v, w = 0.15, 0.2
+    s0 = oscillator.default_state()
+    for _ in range(40):  # into the rhythm
+        s0, _, _ = legs.step(W, mu, s0)
+    s, q = command.step(legs, W, mu, K, s0, jnp.asarray([v, w], jnp.float32))
+    rate, stride, turn = 1 + 1.0 * 0.05, 1 + 2.0 * 0.05, 0.5 * 0.2
+    osc = legs.osc.replace(dt=jnp.float32(legs.osc.dt) * jnp.float32(rate))
+    s_ref, y = oscillator.step_control(W, osc, s0)
+    np.testing.assert_allclose(np.asarray(s.x), np.asarray(s_ref.x), rtol=1e-6)
+    theta = np.asarray(gait.oscillator_angles(y, mu))
+    theta = theta * [stride * (1 - turn), 1, stride * (1 + turn), 1, stride, stride]
+    q_ref = np.asarray(gait.angle_targets(jnp.asarray(theta, jnp.float32)))
+    q = np.asarray(q)
+    hp = gait.HIP_PITCH
+    np.testing.assert_allclose(
+        np.delete(q, [0, 6]), np.delete(q_ref, [0, 6]), atol=1e-6
+    )
+    np.testing.assert_allclose(q[[0, 6]], 1.0 * w * q_ref[[hp, 6 + hp]], atol=1e-6)
+    # A faster command speeds the rhythm: after 1 s the phase has moved on.
+    fast = slow = s0
+    cstep = jax.jit(lambda s, c: command.step(legs, W, mu, K, s, c))
+    for _ in range(100):
+        fast, _ = cstep(fast, jnp.asarray([0.2, 0.0], jnp.float32))
+        slow, _ = cstep(slow, NEUTRAL)
+    assert not np.allclose(np.asarray(fast.x), np.asarray(slow.x), atol=1e-3)
+
+
+def test_command_gains_are_clipped_to_their_bounds():
+    k = command.gains(jnp.asarray([99.0, -5.0, -9.0, 3.0]))
+    assert np.asarray(k).tolist() == [10.0, 0.0, -2.0, 3.0]
+
+
+@pytest.mark.parametrize(
+    "v, w, match",
+    [
+        (float("nan"), 0.0, "speed command must be finite"),
+        (0.1, float("inf"), "turn command must be finite"),
+        (0.5, 0.0, r"outside the range .*\[0.05, 0.2\] m/s"),
+        (0.1, -0.4, r"outside the range .*\[-0.3, 0.3\] rad/s"),
+    ],
+)
+def test_bad_commands_are_one_line(v, w, match):
+    ph = PhysicsConfig(kind="3d", commands=True)
+    with pytest.raises(ConfigError, match=match) as err:
+        steer.check_commands([v], [w], ph)
+    assert "\n" not in str(err.value)
+
+
+# -- the 3-D side ---------------------------------------------------------------------
+
+
+def test_schedules_start_neutral_and_stay_in_range():
+    ph = PhysicsConfig(kind="3d", seconds=8.0, starts=4, commands=True)
+    s = steer.schedules(ph, 0)
+    assert s.shape == (4, 800, 2)
+    assert np.allclose(s[:, :200], [command.V_REF, 0.0])
+    assert s[:, 200:, 0].min() >= 0.05 and s[:, 200:, 0].max() <= 0.2
+    assert np.abs(s[:, 200:, 1]).max() <= 0.3
+    assert np.array_equal(s, steer.schedules(ph, 0))
+    assert not np.array_equal(s, steer.schedules(ph, 0, draw=1))
+    assert not np.array_equal(s, steer.schedules(ph, 1))
+
+
+def test_measure_on_an_arc():
+    """A CoM on a circle at v = 0.12 m/s turning at w = 0.25 rad/s: the
+    window's speed along the heading and yaw rate, across the +-pi wrap."""
+    v, w, t = 0.12, 0.25, np.arange(2000) * walk3d.DT
+    yaw = 3.0 + w * t  # crosses pi
+    obs = np.zeros((len(t), walk3d.N_OBS))
+    obs[:, 5] = v / w * (np.sin(yaw) - np.sin(yaw[0]))
+    obs[:, 6] = -v / w * (np.cos(yaw) - np.cos(yaw[0]))
+    obs[:, walk3d.YAW] = (yaw + np.pi) % (2 * np.pi) - np.pi
+    got_v, got_w = steer.measure(obs, (100, 400))
+    assert got_w == pytest.approx(w, rel=1e-9)
+    assert got_v == pytest.approx(v, rel=1e-4)  # the arc, not the chord
+
+
+def test_tracking_scores_a_fall_as_the_worst():
+    ph = PhysicsConfig(
+        kind="3d",
+        seconds=4.0,
+        starts=1,
+        commands=True,
+        command_segments=2,
+        command_settle=0.5,
+    )
+    obs = np.zeros((400, walk3d.N_OBS), np.float32)
+    obs[:, 5] = np.arange(400) * walk3d.DT * 0.1  # 0.1 m/s straight
+    cmd = jnp.asarray(np.tile([0.1, 0.0], (400, 1)), jnp.float32)
+    err, ev, ew = steer.tracking(jnp.asarray(obs), cmd, 400, ph)
+    assert float(err) == pytest.approx(0.0, abs=1e-3)
+    err, _, _ = steer.tracking(jnp.asarray(obs), cmd, 300, ph)  # falls in segment 2
+    assert float(err) == pytest.approx(steer.ERROR_CAP / 2, abs=1e-3)
+    # Standing still scores worse than walking at a wrong fixed speed.
+    fast = jnp.asarray(np.tile([0.2, 0.0], (400, 1)), jnp.float32)
+    e_still = steer.tracking(jnp.asarray(obs * 0.0), fast, 400, ph)[0]
+    e_slow = steer.tracking(jnp.asarray(obs * 0.4), fast, 400, ph)[0]  # 0.04 m/s
+    assert float(e_slow) < float(e_still)
+
+
+def test_physics_commands_are_validated():
+    with pytest.raises(ConfigError, match='commands needs kind = "3d"'):
+        PhysicsConfig(commands=True)
+    with pytest.raises(ConfigError, match="speed_range"):
+        PhysicsConfig(kind="3d", commands=True, speed_range=(0.2, 0.1))
+    with pytest.raises(ConfigError, match="command_settle must leave"):
+        PhysicsConfig(kind="3d", seconds=2.0, commands=True, command_settle=0.9)
+    PhysicsConfig(kind="3d", seconds=2.0, command_settle=0.9)  # no commands: fine
+    with pytest.raises(ConfigError, match="was not evolved with commands"):
+        steer.require_commands(PhysicsConfig(kind="3d"), "runs/x")
+
+
+def test_a_positive_turn_command_turns_left_in_c(gait3d):
+    """MuJoCo C, 8 s from standing, the hip yaw gain alone: +0.3 rad/s turns
+    the walk left, -0.3 right, 0 keeps the heading."""
+    cfg = fitness3d.env_config(fterms.default_config())
+    r = walk3d.env(cfg).robot
+    q0 = np.repeat(r.stand_qpos[None], 3, 0)
+    s = steer.Steerer(
+        gait3d,
+        np.array([0, 0, 0, 1.5], np.float32),
+        None,
+        cfg,
+        q0,
+        np.zeros((3, r.mj_model.nv)),
+    )
+    cmd = np.array([[0.1, 0.3], [0.1, 0.0], [0.1, -0.3]])
+    obs = np.stack([s.step(cmd) for _ in range(800)], 1)
+    assert not s.fallen(obs[:, -1]).any()
+    turned = np.degrees(np.diff(steer.unwrap(obs[:, [0, -1], walk3d.YAW]))[:, 0])
+    assert turned[0] > 20 and turned[2] < -20 and abs(turned[1]) < 5
+
+
+def test_the_heading_controller_turns_toward_its_target(gait3d):
+    """The proportional controller's sign: a target to the left gives w > 0,
+    and in C the walk ends on a heading 30 degrees left of its start."""
+    from cpgevo.analysis import steer_run
+
+    assert steer.heading_command(0.5, 0.0, 1.0, 0.3) == pytest.approx(0.3)
+    assert steer.heading_command(-0.1, 0.0, 1.0, 0.3) == pytest.approx(-0.1)
+    assert steer.heading_command(3.0, -3.0, 1.0, 1.0) < 0  # the short way round
+    ph = PhysicsConfig(kind="3d", commands=True)
+    g = steer_run.Gait(
+        gait3d,
+        np.array([0, 0, 0, 1.5], np.float32),
+        None,
+        fterms.default_config(),
+        ph,
+        "default",
+    )
+    plan = steer_run.Plan("heading", speed=0.1, heading=np.radians(30.0), gain=1.0)
+    trace = steer_run.walk(g, plan, 12.0, keep_qpos=False)
+    assert trace["fell_s"] == [None]
+    yaw = steer.unwrap(trace["obs"][0, :, walk3d.YAW].astype(np.float64))
+    final = np.degrees(np.mean(yaw[-200:]) - trace["heading0"][0])
+    assert 20 < final < 40
+
+
+# -- runs and the command -------------------------------------------------------------
+
+
+def test_a_steering_run_records_its_command_gains(steer_run_dir):
+    best = json.loads((steer_run_dir / "best.json").read_text())
+    assert len(best["genes"]) == genome.N_GENES + command.N_GENES
+    assert best["command_genes"] == command.N_GENES
+    assert set(command.GENE_NAMES) <= set(best["commands"])
+    assert {"command_speed_error", "command_turn_error"} <= set(best["terms"])
+    genes, spec = genome.load_gait(steer_run_dir / "best.json")
+    assert genes.shape == (genome.N_GENES,) and spec is None
+
+
+def test_cpgevo_steer_writes_its_report(steer_run_dir, tmp_path, capsys):
+    out = tmp_path / "steer"
+    rc = cli.main(
+        [
+            "steer",
+            str(steer_run_dir),
+            "--speed",
+            "0.15",
+            "--turn",
+            "0.1",
+            "--seconds",
+            "1",
+            "--no-video",
+            "--out",
+            str(out),
+        ]
+    )
+    assert rc == 0
+    rec = json.loads((out / "steer.json").read_text())
+    assert rec["plan"]["kind"] == "fixed" and rec["summary"]["robots"] == 1
+    assert (out / "steer.png").is_file()
+    cap = capsys.readouterr()
+    line = [
+        x for x in (cap.out + cap.err).splitlines() if x.startswith("cpgevo steer:")
+    ]
+    assert len(line) == 1 and "of 1 stay up 1 s" in line[0]
+
+
+@pytest.mark.parametrize(
+    "args, match",
+    [
+        (["--speed", "0.5"], "outside the range"),
+        (["--speed", "nan"], "must be finite"),
+        (["--turn", "-1"], "outside the range"),
+        (["--square", "0"], "--square must be a side > 0"),
+        (["--seconds", "0"], "--seconds must be in"),
+    ],
+)
+def test_cpgevo_steer_refuses_bad_input_before_writing(
+    steer_run_dir, tmp_path, capsys, args, match
+):
+    out = tmp_path / "steer"
+    rc = cli.main(["steer", str(steer_run_dir), "--out", str(out), "--no-video", *args])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and match in err[0]
+    assert not out.exists()
+
+
+def test_a_command_table_is_read_and_checked(tmp_path):
+    from cpgevo.analysis import steer_run
+
+    good = tmp_path / "t.csv"
+    good.write_text("t,v,w\n0,0.1,0\n5,0.15,0.2\n")
+    assert steer_run.read_table(good) == ((0.0, 0.1, 0.0), (5.0, 0.15, 0.2))
+    for text, match in (
+        ("0,0.1\n", "three numbers"),
+        ("1,0.1,0\n", "start at 0"),
+        ("0,0.1,0\n0,0.2,0\n", "increase"),
+        ("0,x,0\n", "not a table"),
+    ):
+        bad = tmp_path / "bad.csv"
+        bad.write_text(text)
+        with pytest.raises(InputFileError, match=match):
+            steer_run.read_table(bad)
+
+
+def test_humanoid_yaw_of_a_turned_trunk():
+    a = 0.7
+    q = np.array([np.cos(a / 2), 0.0, 0.0, np.sin(a / 2)])
+    assert humanoid.quat_to_yaw(q) == pytest.approx(a)
+    assert float(humanoid.quat_to_yaw(jnp.asarray(q, jnp.float32))) == pytest.approx(a)
