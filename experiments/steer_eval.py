@@ -68,6 +68,7 @@ def main(argv=None) -> int:
     p.add_argument("--square-starts", type=int, default=8)
     p.add_argument("--seconds", type=float, default=20.0)
     p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--square-seconds", type=float, default=90.0)
     p.add_argument("--out")
     p.add_argument(
         "--fixed",
@@ -95,9 +96,9 @@ def main(argv=None) -> int:
         print(rows[-1], file=sys.stderr, flush=True)
     plan = steer_run.Plan("waypoints", speed=0.1, waypoints=steer_run.square(1.0))
     trace = steer_run.walk(
-        gait, plan, 90.0, a.square_starts, 0.02, a.seed, keep_qpos=False
+        gait, plan, a.square_seconds, a.square_starts, 0.02, a.seed, keep_qpos=False
     )
-    sq = steer_run.measure(trace, 90.0)
+    sq = steer_run.measure(trace, a.square_seconds)
     square = {
         "closed": sq["summary"].get("closed"),
         "robots": len(sq["robots"]),

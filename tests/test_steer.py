@@ -342,3 +342,21 @@ def test_humanoid_yaw_of_a_turned_trunk():
     q = np.array([np.cos(a / 2), 0.0, 0.0, np.sin(a / 2)])
     assert humanoid.quat_to_yaw(q) == pytest.approx(a)
     assert float(humanoid.quat_to_yaw(jnp.asarray(q, jnp.float32))) == pytest.approx(a)
+
+
+def test_steer_eval_tiny(steer_run_dir, tmp_path):
+    """experiments/steer_eval.py on the tiny run: every target row and the
+    square are measured and written."""
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).parents[1] / "experiments"))
+    import steer_eval
+
+    out = tmp_path / "eval"
+    args = [str(steer_run_dir), "--starts", "1", "--square-starts", "1",
+            "--seconds", "1", "--square-seconds", "1", "--out", str(out)]  # fmt: skip
+    assert steer_eval.main(args) == 0
+    rec = json.loads((out / "steer_eval.json").read_text())
+    assert len(rec["rows"]) == len(steer_eval.SPEEDS) + len(steer_eval.TURNS)
+    assert rec["square"]["robots"] == 1
+    assert (out / "steer_eval.md").read_text().startswith("| test |")
