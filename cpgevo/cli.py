@@ -953,10 +953,6 @@ def _cmd_steer(args):
 
     from cpgevo.analysis import steer_run
 
-    if not math.isfinite(args.speed) or not math.isfinite(args.turn):
-        raise ConfigError(
-            f"--speed and --turn must be finite, got {args.speed}, {args.turn}"
-        )
     common = {"speed": args.speed, "gain": args.gain}
     if args.schedule:
         plan = steer_run.Plan(

@@ -316,10 +316,12 @@ def measure(trace: dict, seconds: float) -> dict:
         f = trace["fell_s"][i]
         end = t_n if f is None else int(round(f / DT)) - 1
         rows = []
+        walk = obs[i].astype(np.float64)
+        yaw = steer.unwrap(walk[:, walk3d.YAW])
         for a, z in wins:
             if z >= end:
                 break
-            v, w = steer.measure(obs[i].astype(np.float64), (a, z))
+            v, w = steer.measure(walk, (a, z), yaw)
             rows.append(
                 {
                     "t_s": [a * DT, (z + 1) * DT],
@@ -329,7 +331,7 @@ def measure(trace: dict, seconds: float) -> dict:
                     "turn": float(w),
                 }
             )
-        yaw = steer.unwrap(obs[i, : max(end, 1), walk3d.YAW].astype(np.float64))
+        yaw = yaw[: max(end, 1)]
         robot = {
             "fell_s": f,
             "windows": rows,
@@ -444,20 +446,14 @@ SMOOTH_S = 1.0  # s: the figure's sliding window
 
 def sliding(obs: np.ndarray, width: int):
     """Speed along the heading and yaw rate of ``obs[T, 15]`` over a sliding
-    window of ``width`` cycles: ``(t_centre[M], v[M], w[M])`` (as
-    ``steer.measure``: the CoM's path projected on each cycle's heading)."""
-    yaw = steer.unwrap(obs[:, walk3d.YAW].astype(np.float64))
-    com = obs[:, 5:7].astype(np.float64)
-    h = 0.5 * (yaw[1:] + yaw[:-1])
-    d = com[1:] - com[:-1]
-    along = np.concatenate(
-        [[0.0], np.cumsum(d[:, 0] * np.cos(h) + d[:, 1] * np.sin(h))]
-    )
-    a = np.arange(0, max(len(obs) - width, 0))
-    b = a + width
-    dur = width * DT
-    v = (along[b] - along[a]) / dur
-    return (a + 0.5 * width + 1) * DT, v, (yaw[b] - yaw[a]) / dur
+    window of ``width`` cycles (``steer.measure`` of each):
+    ``(t_centre[M], v[M], w[M])``."""
+    obs = obs.astype(np.float64)
+    yaw = steer.unwrap(obs[:, walk3d.YAW])
+    starts = np.arange(0, max(len(obs) - width, 0))
+    vw = np.array([steer.measure(obs, (a, a + width), yaw) for a in starts])
+    vw = vw.reshape(-1, 2)
+    return (starts + 0.5 * width + 1) * DT, vw[:, 0], vw[:, 1]
 
 
 def _figure(rec: dict, trace: dict, path: Path) -> Path:

@@ -145,9 +145,8 @@ class HumanoidConfig:
         missing = [n for n in MODEL_OPTIONS if getattr(self, n) is None]
         if not missing:
             return self
-        own = model_options(robot) if robot is not None else _options_of(
-            self.model_path, self.joint_map
-        )  # fmt: skip
+        robot = load_robot(self.model_path, self.joint_map) if robot is None else robot
+        own = model_options(robot)
         if self.timestep is None:
             _check_timestep(own["timestep"], "the model's own <option timestep>")
         return self.replace(**{n: own[n] for n in missing})
@@ -195,10 +194,6 @@ def model_options(robot: Robot) -> dict:
         "jacobian": _JACOBIAN_NAMES.get(int(opt.jacobian), str(opt.jacobian)),
         "integrator": _INTEGRATOR_NAMES.get(int(opt.integrator), str(opt.integrator)),
     }
-
-
-def _options_of(model_path, joint_map) -> dict:
-    return model_options(load_robot(model_path, joint_map))
 
 
 def _check_timestep(timestep, what: str) -> None:

@@ -112,12 +112,13 @@ def unwrap(yaw):
     return yaw[..., :1] + xp.concatenate([zero, xp.cumsum(d, axis=-1)], axis=-1)
 
 
-def measure(obs, win: tuple[int, int]):
+def measure(obs, win: tuple[int, int], yaw=None):
     """``(speed m/s, yaw rate rad/s)`` of ``obs[T, 15]`` over cycles ``win``
-    (module docstring), JAX or NumPy."""
+    (module docstring), JAX or NumPy; ``yaw``: the walk's
+    ``unwrap(obs[:, YAW])`` when the caller has it (several windows)."""
     xp = jnp if isinstance(obs, jax.Array) else np
     a, b = win
-    yaw = unwrap(obs[:, walk3d.YAW])
+    yaw = unwrap(obs[:, walk3d.YAW]) if yaw is None else yaw
     dur = (b - a) * DT
     rate = (yaw[b] - yaw[a]) / dur
     h = 0.5 * (yaw[a:b] + yaw[a + 1 : b + 1])  # each step's heading
@@ -131,8 +132,9 @@ def tracking(obs, cmd, first, physics: PhysicsConfig):
     (rad/s) errors over the segments finished before cycle ``first`` (the
     fall; 0 when it falls in the first segment, whose score is then the cap)."""
     errs, ev, ew, ok = [], [], [], []
+    yaw = unwrap(obs[:, walk3d.YAW])
     for win in windows(physics):
-        v, w = measure(obs, win)
+        v, w = measure(obs, win, yaw)
         dv, dw = jnp.abs(v - cmd[win[1], 0]), jnp.abs(w - cmd[win[1], 1])
         done = jnp.asarray(win[1] < first)
         cap = ERROR_CAP
@@ -217,7 +219,8 @@ class Steerer:
         e = walk3d.env(self.cfg)
         self.cphys = walk3d.c_physics(self.cfg)
         r = e.robot
-        W, mu = genome.decode(jnp.asarray(np.asarray(self.genes, np.float32)[:53]))
+        gait = np.asarray(self.genes, np.float32)[: genome.N_GENES]
+        W, mu = genome.decode(jnp.asarray(gait))
         fb = (
             self.fb if self.fb is not None and self.fb.on else feedback.FeedbackConfig()
         )
