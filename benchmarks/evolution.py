@@ -74,7 +74,8 @@ def bench_jax(population, children, chunk, reps, speculative=True):
     rs = init(jax.random.key(0), fp)
     jax.block_until_ready(rs)
     run = evolution._chunk_fn(cfg, ev, False)
-    stop = (jnp.int32(cfg.evolution.generations), jnp.int32(0), jnp.bool_(False))
+    stop = (jnp.int32(cfg.evolution.generations), jnp.int32(0), jnp.bool_(False),
+            jnp.bool_(False))
     t = time.perf_counter()
     state = {"rs": jax.block_until_ready(run(rs, fp, *stop)[0])}
     compile_s = time.perf_counter() - t
@@ -97,7 +98,7 @@ def bench_speculative(population, generations, widths, chunk=1000):
     fp = evolution.fitness_params(base.fitness_params)
     rs0 = evolution._initial_fn(base, ev, False)(jax.random.key(0), fp)
     jax.block_until_ready(rs0)
-    stop = (jnp.int32(generations), jnp.int32(0), jnp.bool_(False))
+    stop = (jnp.int32(generations), jnp.int32(0), jnp.bool_(False), jnp.bool_(False))
     rows, ref = [], None
     for width in (None, *widths):
         spec = {"speculative": width is not None, "speculative_batch": width or 1}

@@ -455,6 +455,76 @@ def test_init_from_fills_a_small_source(planar_run):
     assert np.all((genes >= low) & (genes <= high))
 
 
+def fake_source(tmp_path, planar_run, physics, extra, hall=None):
+    """A run folder whose genomes are the planar run's with ``extra`` genes
+    after the 53, under a config.json with ``physics`` (and a hall of fame)."""
+    src = tmp_path / f"src{len(list(tmp_path.iterdir()))}"
+    src.mkdir()
+    record = json.loads((planar_run / "config.json").read_text())
+    record["config"]["physics"] = physics
+    (src / "config.json").write_text(json.dumps(record))
+    tree = final_state(planar_run)
+    n = tree["genes"].shape[0]
+    tree["genes"] = np.concatenate(
+        [tree["genes"], np.tile(np.float32(extra), (n, 1))], axis=1
+    )
+    if hall is not None:
+        tree.update(hall)
+    checkpoint.save(src / "checkpoints", 4, tree, {})
+    return src, tree
+
+
+def test_init_from_copies_genes_by_layout(tmp_path, planar_run):
+    """Gains are copied only into the same role: a steering source's command
+    gains into a steering run, never into a feedback run of the same width;
+    feedback gains only under the same spec."""
+    steer = {"kind": "3d", "commands": True}
+    src, tree = fake_source(tmp_path, planar_run, steer, [0.5, 1.5, 0.25, 2.0])
+    best = tree["genes"][np.argmin(tree["fitness"])]
+    fb4 = FB + ",pitch:hip_pitch:evolve,roll_rate:hip_roll:evolve"
+    cmd = {"commands": True, "seconds": 1.0, "command_segments": 1,
+           "command_settle": 0.5}  # fmt: skip
+    for ph, want, kept in (
+        (cmd, [0.5, 1.5, 0.25, 2.0], ["gait", "commands"]),
+        ({"feedback": fb4}, [0.0] * 4, ["gait"]),  # same width, other role
+        ({**cmd, "feedback": FB}, [0, 0, 0.5, 1.5, 0.25, 2.0],
+         ["gait", "commands"]),
+    ):  # fmt: skip
+        cfg = tiny3d(physics=ph)
+        genes, rec = runfolder.seed_population(
+            src, 4, cfg.gene_bounds(), 0, start=cfg.gene_start(), physics=cfg.physics
+        )
+        np.testing.assert_array_equal(genes[0, :53], best[:53])
+        np.testing.assert_array_equal(genes[:, 53:], np.tile(np.float32(want), (4, 1)))
+        assert rec.get("genes_kept", ["gait", "commands"]) == kept
+    # Feedback gains under the same spec are kept, under another dropped.
+    fb = {"kind": "3d", "feedback": FB}
+    src, _ = fake_source(tmp_path, planar_run, fb, [0.3, 0.7])
+    for spec, want in ((FB, [0.3, 0.7]), ("roll:hip_roll:evolve,pitch:hip_pitch:evolve",
+                                           [0.0, 0.0])):  # fmt: skip
+        cfg = tiny3d(physics={"feedback": spec})
+        genes, _ = runfolder.seed_population(
+            src, 4, cfg.gene_bounds(), 0, start=cfg.gene_start(), physics=cfg.physics
+        )
+        np.testing.assert_array_equal(genes[:, 53:], np.tile(np.float32(want), (4, 1)))
+
+
+def test_init_from_a_hall_of_fame_leads_with_its_best_mean(tmp_path, planar_run):
+    g = final_state(planar_run)["genes"]
+    hall = {
+        "hof_genes": np.stack([g[3], g[5], g[0]]).astype(np.float32),
+        "hof_fitness": np.float32([3.0, 1.0, 0.0]),  # means 1.0, 0.5, empty
+        "hof_terms": np.zeros((3, 6), np.float32),
+        "hof_n": np.int32([3, 2, 0]),
+    }
+    src, tree = fake_source(tmp_path, planar_run, {"kind": "3d"}, [], hall)
+    bounds = config.preset("quick").gene_bounds()
+    genes, rec = runfolder.seed_population(src, 4, bounds, 0)
+    np.testing.assert_array_equal(genes[:2], np.stack([g[5], g[3]]))
+    np.testing.assert_array_equal(genes[2], g[np.argmin(tree["fitness"])])
+    assert rec["from_hall_of_fame"] == 2 and rec["source_best_fitness"] == 0.5
+
+
 def test_feedback_needs_3d_physics():
     with pytest.raises(ConfigError, match="planar walker has no dynamics"):
         config.from_dict({"preset": "quick", "physics": {"feedback": FB}})

@@ -28,7 +28,7 @@ LAYERS = (
 # Siblings that never reach each other: both walkers share ``measure``.
 APART = {("body", "planar"), ("planar", "body")}
 # Pure algorithm modules that import nothing of cpgevo.
-PURE = {"cpgevo.evolve.ssga"}
+PURE = {"cpgevo.evolve.ssga", "cpgevo.evolve.halloffame"}
 
 
 def layer_of(module: str) -> str:

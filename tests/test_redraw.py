@@ -15,7 +15,7 @@ import pytest
 from cpgevo.body import fitness3d, humanoid, physics, walk3d
 from cpgevo.cpg import oscillator
 from cpgevo.errors import ConfigError
-from cpgevo.evolve import checkpoint, config, evolution
+from cpgevo.evolve import checkpoint, config, evolution, halloffame
 from cpgevo.measure import terms as fterms
 
 
@@ -142,10 +142,102 @@ def test_resumed_redrawn_run_equals_uninterrupted(tmp_path, redrawn):
 
 def test_redrawn_sweep_runs(tmp_path):
     sweep = config.sweep_from_dict(
-        tiny(), {"runs": [{"name": "a"}, {"name": "fast", "desired_speed": 0.2}]}
+        tiny(hall_of_fame=2),
+        {"runs": [{"name": "a"}, {"name": "fast", "desired_speed": 0.2}]},
     )
     r = evolution.run_sweep(sweep, tmp_path / "s", **quiet())
     assert r.status == "finished" and len(r.best_fitness) == 2
+    for name in ("a", "fast"):
+        best = json.loads((tmp_path / "s" / "runs" / name / "best.json").read_text())
+        assert best["hall_of_fame"]["draws"] >= 2
+
+
+# --- the hall of fame (physics.hall_of_fame) -------------------------------------
+
+
+def test_hall_update_ranks_means_and_skips_clones():
+    """Members add the new draw; the population's best join with two draws
+    (old + new), a clone of a member or of a better newcomer does not; the
+    best means stay, best first."""
+    g = lambda *v: jnp.asarray(v, jnp.float32)[:, None] * jnp.ones((1, 2))  # noqa: E731
+    hall = (g(7.0, 0.0), g(1.0, 0.0)[:, 0], jnp.zeros((2, 1)),
+            jnp.asarray([1, 0], jnp.int32))  # fmt: skip
+    walked = (g(0.5, 9.0)[:, 0], jnp.ones((2, 1)))  # member 7: (1 + 0.5) / 2
+    genes = g(3.0, 7.0, 3.0, 5.0)
+    old = (g(0.2, 0.1, 0.2, 0.9)[:, 0], jnp.ones((4, 1)))
+    new = (g(0.4, 0.1, 0.4, 0.0)[:, 0], jnp.ones((4, 1)))
+    gh, fh, th, nh = halloffame.update(hall, walked, genes, old, new)
+    # Candidates: 7 (a member: 1.5 over 2), 3 (0.6 over 2; its clone at row 2
+    # left out), 7's population row left out as a member.
+    np.testing.assert_array_equal(gh[:, 0], [3.0, 7.0])
+    np.testing.assert_allclose(np.asarray(fh), [0.6, 1.5], rtol=1e-6)
+    np.testing.assert_array_equal(nh, [2, 2])
+    np.testing.assert_array_equal(th[:, 0], [2.0, 1.0])
+    np.testing.assert_allclose(np.asarray(halloffame.mean(fh, nh)), [0.3, 0.75])
+
+
+@pytest.fixture(scope="module")
+def hall_run(tmp_path_factory):
+    path = tmp_path_factory.mktemp("hall") / "run"
+    evolution.evolve(tiny(hall_of_fame=2), path, **quiet())
+    return path
+
+
+def test_hall_of_fame_leaves_the_search_alone(hall_run, redrawn):
+    """The same run with a hall: the same metrics and final population, bit
+    for bit; only best.json's choice may differ."""
+    assert (hall_run / "metrics.jsonl").read_text() == (
+        redrawn / "metrics.jsonl"
+    ).read_text()
+    a = checkpoint.restore(redrawn / "checkpoints")[1]
+    b = checkpoint.restore(hall_run / "checkpoints")[1]
+    assert set(b) - set(a) == set(evolution.HALL_FIELDS)
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+
+
+def test_hall_scores_are_sums_over_the_last_draws(hall_run):
+    """A member walked on n draws holds the evaluator's scores summed over the
+    last n (a member joins with the block that ended and the new one, then
+    gains one a block; 5 generations in blocks of 2 end with draw 3, after
+    the last block's draw 2); best.json is the best mean."""
+    cfg = tiny(hall_of_fame=2)
+    tree = checkpoint.restore(hall_run / "checkpoints")[1]
+    n = tree["hof_n"]
+    assert np.all(n >= 2) and np.all(n <= 4)
+    ev = evolution.default_evaluator(cfg)
+    fp = evolution.fitness_params(cfg.fitness_params)
+    f = jax.jit(lambda g, d: ev(g, fp, cfg.fitness, cfg.oscillator, draw=d))
+    genes = jnp.asarray(tree["hof_genes"])
+    on = {d: np.asarray(f(genes, jnp.int32(d))[0]) for d in range(4)}
+    for i, k in enumerate(n):
+        total = np.float32(0)
+        for d in range(4 - k, 4):
+            total = np.float32(total + on[d][i]) if d > 4 - k else on[d][i]
+        np.testing.assert_allclose(tree["hof_fitness"][i], total, rtol=1e-6)
+    best = json.loads((hall_run / "best.json").read_text())
+    means = tree["hof_fitness"] / n
+    h = int(np.argmin(means))
+    np.testing.assert_array_equal(np.float32(best["genes"]), tree["hof_genes"][h])
+    assert best["fitness"] == pytest.approx(float(means[h]))
+    assert best["hall_of_fame"]["draws"] == int(n[h])
+    assert best["hall_of_fame"]["last_draw_best"]["fitness"] == pytest.approx(
+        float(tree["fitness"].min())
+    )
+
+
+def test_resumed_hall_run_equals_uninterrupted(tmp_path, hall_run):
+    part = tmp_path / "part"
+    evolution.evolve(tiny(hall_of_fame=2), part, until=2, **quiet())
+    evolution.resume(part, until=4, **quiet())
+    assert evolution.resume(part, **quiet()).status == "finished"
+    a = checkpoint.restore(hall_run / "checkpoints")[1]
+    b = checkpoint.restore(part / "checkpoints")[1]
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+    assert json.loads((hall_run / "best.json").read_text()) == json.loads(
+        (part / "best.json").read_text()
+    )
 
 
 @pytest.mark.parametrize(
@@ -155,6 +247,9 @@ def test_redrawn_sweep_runs(tmp_path):
         ({"redraw_every": 1.5}, "redraw_every must be an integer >= 0"),
         ({"redraw_every": 2, "starts": 1}, "needs starts >= 2"),
         ({"redraw_every": 2, "kind": "planar"}, 'needs kind = "3d"'),
+        ({"redraw_every": 2, "hall_of_fame": -1}, "hall_of_fame must be an integer"),
+        ({"redraw_every": 2, "hall_of_fame": 1.5}, "hall_of_fame must be an integer"),
+        ({"hall_of_fame": 4}, "hall_of_fame needs redraw_every > 0"),
     ],
 )
 def test_bad_redraw_is_one_line(values, message):

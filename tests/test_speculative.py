@@ -69,7 +69,7 @@ def run_chunks(cfg, evaluator):
     chunk = evolution._chunk_fn(cfg, evaluator, False)
     stop, rs, lines = jnp.int32(cfg.evolution.generations), rs0, []
     while int(rs.ga.generation) < cfg.evolution.generations:
-        rs, m = chunk(rs, fp, stop, jnp.int32(0), jnp.bool_(False))
+        rs, m = chunk(rs, fp, stop, jnp.int32(0), jnp.bool_(False), jnp.bool_(False))
         lines.append(m)
     return rs0, rs, jax.tree.map(lambda *a: np.concatenate(a), *lines)
 
@@ -163,7 +163,8 @@ def test_stop_inside_a_batch_and_partial_chunk():
         chunk = evolution._chunk_fn(c, toy, False)
         lines = []
         for _ in range(3):
-            rs, m = chunk(rs, fp, jnp.int32(45), jnp.int32(0), jnp.bool_(False))
+            rs, m = chunk(rs, fp, jnp.int32(45), jnp.int32(0), jnp.bool_(False),
+                           jnp.bool_(False))
             lines.append(m)
         out.append((None, rs, jax.tree.map(lambda *a: np.concatenate(a), *lines)))
     assert_same(*out)

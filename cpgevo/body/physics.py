@@ -96,6 +96,15 @@ class PhysicsConfig:
             the same draw (common random numbers within a block) and no
             genome keeps a score earned on starts the others no longer face
             (docs/evolution.md, "Fresh draws").
+        hall_of_fame: H, genomes kept with their scores summed over every
+            draw they were walked on (beyond the paper; 0, the default, off;
+            needs ``redraw_every``). At each block's start the H of them and
+            the population's H best of the block that ended are walked on
+            the new draw, and the H best means stay; after the last
+            generation they are walked on one more draw, never used in the
+            run, and best.json is the best mean, not the best on the last
+            draw alone. The search itself is unchanged (docs/evolution.md,
+            "Hall of fame").
         commands: steering (beyond the paper, 3-D only; ``cpgevo.body.steer``):
             each walk follows a schedule of speed and yaw-rate commands, four
             command gains (``cpgevo.cpg.command``) are genes after the 53 and
@@ -133,6 +142,7 @@ class PhysicsConfig:
     slope: float = 0.0
     imu_noise: float = 0.0
     redraw_every: int = 0
+    hall_of_fame: int = 0
     commands: bool = False
     speed_range: tuple[float, ...] = (0.05, 0.2)
     turn_range: tuple[float, ...] = (-0.3, 0.3)
@@ -198,6 +208,16 @@ class PhysicsConfig:
             raise ConfigError(
                 "physics.redraw_every needs starts >= 2: start 0 is the standing "
                 "start, the same in every draw"
+            )
+        h = self.hall_of_fame
+        if not isinstance(h, int) or isinstance(h, bool) or not 0 <= h <= 256:
+            raise ConfigError(
+                f"physics.hall_of_fame must be an integer 0..256 (genomes), got {h!r}"
+            )
+        if h and not r:
+            raise ConfigError(
+                "physics.hall_of_fame needs redraw_every > 0: with one draw every "
+                "genome keeps its one score"
             )
 
     def _check_disturbances(self):

@@ -62,16 +62,15 @@ def write_results(
     summary = []
     for i, m in enumerate(members):
         one = {k: v[i] for k, v in tree.items()} if sweep else tree
-        fit = one["fitness"]
-        b = int(np.argmin(fit))
-        genes = one["genes"][b]
+        genes, fit_b, terms_b, hall = _chosen(one, names, log)
         gait_genes, fb, K = split_genes(genes, m.cfg.physics)
         W, mu = genome.decode(jnp.asarray(gait_genes))
         best = {
             "generation": int(one["generation"]),
-            "fitness": float(fit[b]),
-            "terms": {n: float(v) for n, v in zip(names, one["terms"][b], strict=True)},
+            "fitness": fit_b,
+            "terms": {n: float(v) for n, v in zip(names, terms_b, strict=True)},
             "genes": [float(g) for g in genes],
+            **hall,
             "W": np.asarray(W).tolist(),
             "mu": np.asarray(mu).tolist(),
             **_feedback_record(fb, m.cfg.physics.n_feedback_genes),
@@ -90,12 +89,49 @@ def write_results(
         if m.cfg.physics.three_d:
             _check_3d(m.dir, m.cfg, gait_genes, fb, log)
         if m.cfg.run.figures:
-            _figures(m.dir, m.cfg, one, snaps, log)
+            _figures(m.dir, m.cfg, one, snaps, log, genes)
         summary.append(
             {"name": m.name, "fitness": best["fitness"], "terms": best["terms"]}
         )
     if sweep is not None:
         _write_summary(run_dir, sweep, summary, names, log)
+
+
+def _chosen(one: dict, names, log):
+    """``(genes, fitness, terms, record)`` of the genome best.json holds: the
+    population's best on its last draw, or with a hall of fame
+    (``physics.hall_of_fame``) the hall's best mean over the draws it was
+    walked on; ``record`` is best.json's ``hall_of_fame`` key then (the
+    draws, and the population's best on the last draw beside it)."""
+    fit = one["fitness"]
+    b = int(np.argmin(fit))
+    n = one.get("hof_n")
+    if n is None or not np.any(n > 0):
+        return one["genes"][b], float(fit[b]), one["terms"][b], {}
+    means = np.where(n > 0, one["hof_fitness"] / np.maximum(n, 1), np.inf)
+    h = int(np.argmin(means))
+    record = {
+        "hall_of_fame": {
+            "draws": int(n[h]),
+            "members": [
+                {"draws": int(k), "fitness": float(f)}
+                for k, f in zip(n, means, strict=True)
+                if k > 0
+            ],
+            "last_draw_best": {
+                "fitness": float(fit[b]),
+                "terms": {k: float(v) for k, v in zip(names, one["terms"][b],
+                                                       strict=True)},  # fmt: skip
+                "genes": [float(g) for g in one["genes"][b]],
+            },
+        }
+    }
+    log(
+        f"hall of fame: best.json is the best mean fitness {means[h]:.4g} over "
+        f"{int(n[h])} draws (the population's best on the last draw alone: "
+        f"{float(fit[b]):.4g})"
+    )
+    return one["hof_genes"][h], float(means[h]), one["hof_terms"][h] / n[h], record
 
 
 def robot_record(fconfig) -> dict:
@@ -227,8 +263,9 @@ def check_run(
     return c, paths
 
 
-def _figures(run_dir: Path, cfg, one: dict, snaps, log) -> None:
-    """Figs. 6, 7 and 8; one that cannot be drawn is reported, not fatal."""
+def _figures(run_dir: Path, cfg, one: dict, snaps, log, best_genes) -> None:
+    """Figs. 6, 7 (of ``best_genes``, best.json's) and 8; one that cannot be
+    drawn is reported, not fatal."""
     rows = read_metrics(run_dir / METRICS_FILE)
     try:
         plots.plot_fitness(rows, run_dir / "fig8_fitness.png")
@@ -236,8 +273,7 @@ def _figures(run_dir: Path, cfg, one: dict, snaps, log) -> None:
             plots.plot_fitness_3d(
                 rows, run_dir / "fig8_3d.png", cfg.fitness_params.desired_speed
             )
-        b = int(np.argmin(one["fitness"]))
-        W, _ = genome.decode(jnp.asarray(one["genes"][b][: genome.N_GENES]))
+        W, _ = genome.decode(jnp.asarray(best_genes[: genome.N_GENES]))
         plots.plot_structure(
             np.asarray(W),
             run_dir / "fig7_structure.png",

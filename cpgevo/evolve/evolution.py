@@ -72,6 +72,7 @@ from cpgevo.evolve import (
     artifacts,
     checkpoint,
     config,
+    halloffame,
     multihost,
     runfolder,
     sharding,
@@ -105,7 +106,8 @@ ProgressFn = Callable[[int, dict[str, Any]], None]
 
 @functools.partial(
     jax.tree_util.register_dataclass,
-    data_fields=["ga", "snap_genes", "snap_fitness", "snap_terms"],
+    data_fields=["ga", "snap_genes", "snap_fitness", "snap_terms",
+                 "hof_genes", "hof_fitness", "hof_terms", "hof_n"],  # fmt: skip
     meta_fields=[],
 )
 @dataclasses.dataclass(frozen=True)
@@ -119,12 +121,20 @@ class RunState:
         snap_genes: float32[3, 53] best genome at each snapshot generation.
         snap_fitness: float32[3] its fitness (WORST until reached).
         snap_terms: float32[3, 6] its terms.
+        hof_genes, hof_fitness, hof_terms, hof_n: the hall of fame
+            (``[physics] hall_of_fame = H``, ``cpgevo.evolve.halloffame``):
+            float32[H, G] genomes, float32[H] and [H, T] their fitness and
+            terms summed over int32[H] draws; H = 0 without it.
     """
 
     ga: ssga.SSGAState | strategy.ESState
     snap_genes: jax.Array
     snap_fitness: jax.Array
     snap_terms: jax.Array
+    hof_genes: jax.Array
+    hof_fitness: jax.Array
+    hof_terms: jax.Array
+    hof_n: jax.Array
 
     def replace(self, **changes) -> RunState:
         return dataclasses.replace(self, **changes)
@@ -229,11 +239,16 @@ def _initial_fn(
         fit, terms = evaluate(genes, fparams)
         fit = jnp.where(jnp.isfinite(fit), fit, worst).astype(jnp.float32)
         ga = _search(cfg)[0](key_ga, genes, fit, terms)
+        h = _hall_size(cfg)
         return RunState(
             ga=ga,
             snap_genes=jnp.zeros((3, genes.shape[1]), jnp.float32),
             snap_fitness=jnp.full((3,), worst, jnp.float32),
             snap_terms=jnp.zeros((3, terms.shape[1]), jnp.float32),
+            hof_genes=jnp.zeros((h, genes.shape[1]), jnp.float32),
+            hof_fitness=jnp.zeros((h,), jnp.float32),
+            hof_terms=jnp.zeros((h, terms.shape[1]), jnp.float32),
+            hof_n=jnp.zeros((h,), jnp.int32),
         )
 
     # The state comes out replicated (whole on every device and process).
@@ -272,6 +287,17 @@ def _redraw_every(cfg: config.RunConfig) -> int:
     return ph.redraw_every if ph is not None and ph.three_d else 0
 
 
+def _hall_size(cfg: config.RunConfig) -> int:
+    """H of a run's hall of fame (``physics.hall_of_fame``), 0 for none."""
+    return cfg.physics.hall_of_fame if _redraw_every(cfg) else 0
+
+
+def _last_draw(cfg: config.RunConfig) -> int:
+    """The draw the hall of fame is walked on after the last generation: the
+    one after the run's last block (no generation walked on it)."""
+    return -(-cfg.evolution.generations // _redraw_every(cfg))
+
+
 def _grouped(evaluate, genes, group: int):
     """``evaluate`` over ``genes[N, G]`` ``group`` rows at a time (the last
     group padded with the last genome): ``(fitness[N], terms[N, .])``."""
@@ -300,15 +326,19 @@ def _chunk_plan(cfg: config.RunConfig, gen: int, stop: int) -> tuple[int, int, b
 
 @functools.lru_cache(maxsize=16)
 def _chunk_fn(cfg: config.RunConfig, evaluator: Evaluator, batched: bool):
-    """``chunk(state, fparams, stop, draw, fresh) -> (state, metrics[chunk])``,
-    jitted.
+    """``chunk(state, fparams, stop, draw, fresh, last) -> (state,
+    metrics[chunk])``, jitted.
 
     Generations at or past ``stop`` are no-ops with ``valid`` false, so the same
     compiled chunk serves a final partial chunk and a resumed run. With fresh
     draws (``physics.redraw_every``, :func:`_chunk_plan`) every walk of the
     chunk is on draw ``draw``, and when ``fresh`` the population is first
     walked again on it (``children`` genomes at a time) and its fitness and
-    terms replaced. With
+    terms replaced; with a hall of fame (``physics.hall_of_fame``) its members
+    are walked on the new draw too and the block's best join it
+    (``halloffame.update``), and when ``last`` (the chunk ends the run) the
+    hall and the population are walked on one more draw (``_last_draw``)
+    after the chunk's generations. With
     ``[evolution] speculative`` a k = 1 run (``_speculative_width``) makes and
     walks the children of the coming generations as one batch and keeps them
     while they are the sequential run's (``ssga.propose``): the same states
@@ -321,7 +351,7 @@ def _chunk_fn(cfg: config.RunConfig, evaluator: Evaluator, batched: bool):
     log_every, worst = cfg.run.log_every, fitness.WORST_FITNESS
     mesh = _chunk_mesh(cfg, batched)
     width, length = _speculative_width(cfg, batched), cfg.run.chunk
-    redraw = _redraw_every(cfg)
+    redraw, hall = _redraw_every(cfg), _hall_size(cfg)
 
     def record(rs: RunState, ga: ssga.SSGAState, m: dict):
         """The generation just done: its snapshots and its metrics line."""
@@ -343,20 +373,40 @@ def _chunk_fn(cfg: config.RunConfig, evaluator: Evaluator, batched: bool):
         m["valid"] = jnp.ones((), bool)
         return rs, m
 
-    def chunk(rs: RunState, fparams, stop, draw, fresh):
-        drawn = {"draw": draw} if redraw else {}
+    def chunk(rs: RunState, fparams, stop, draw, fresh, last):
+        def on(draw):
+            """The evaluator on ``draw`` (the run's one draw without redraws)."""
+            drawn = {"draw": draw} if redraw else {}
 
-        def evaluate_k(genes):
-            fit, terms = evaluator(genes, fparams, cfg.fitness, cfg.oscillator,
-                                   **drawn)  # fmt: skip
-            return jnp.where(jnp.isfinite(fit), fit, worst), terms
+            def evaluate_k(genes):
+                fit, terms = evaluator(genes, fparams, cfg.fitness, cfg.oscillator,
+                                       **drawn)  # fmt: skip
+                return jnp.where(jnp.isfinite(fit), fit, worst), terms
 
-        # The k children are split over the devices; a sweep splits its runs.
-        evaluate = evaluate_k if batched else sharding.sharded_batch(evaluate_k, mesh)
+            # The k children are split over the devices; a sweep splits its runs.
+            return evaluate_k if batched else sharding.sharded_batch(evaluate_k, mesh)
+
+        def walk_all(evaluate, rs):
+            """The population and the hall of fame walked on one draw: the
+            population's ``(fitness, terms)`` and the state with the hall
+            updated."""
+            k = cfg.evolution.children
+            fit, terms = _grouped(evaluate, rs.ga.genes, k)
+            if not hall:
+                return fit, terms, rs
+            hof = (rs.hof_genes, rs.hof_fitness, rs.hof_terms, rs.hof_n)
+            slots = halloffame.placeholders(rs.hof_genes, rs.hof_n, rs.ga.genes)
+            walked = _grouped(evaluate, slots, k)
+            old = (rs.ga.fitness, rs.ga.terms)
+            g, f, t, n = halloffame.update(hof, walked, rs.ga.genes, old, (fit, terms))
+            return fit, terms, rs.replace(hof_genes=g, hof_fitness=f, hof_terms=t,
+                                          hof_n=n)  # fmt: skip
+
+        evaluate = on(draw)
         if redraw:  # a new block: every genome walked again on its draw
 
             def again(rs):
-                fit, terms = _grouped(evaluate, rs.ga.genes, cfg.evolution.children)
+                fit, terms, rs = walk_all(evaluate, rs)
                 return rs.replace(ga=rs.ga.replace(fitness=fit, terms=terms))
 
             rs = jax.lax.cond(fresh, again, lambda rs: rs, rs)
@@ -377,11 +427,18 @@ def _chunk_fn(cfg: config.RunConfig, evaluator: Evaluator, batched: bool):
         def body(rs, _):
             return jax.lax.cond(rs.ga.generation < stop, step, skip, rs)
 
-        return jax.lax.scan(body, rs, None, length=length)
+        rs, lines = jax.lax.scan(body, rs, None, length=length)
+        if hall:  # the end of the run: the hall on a draw no block used
+
+            def closing(rs):
+                return walk_all(on(jnp.int32(_last_draw(cfg))), rs)[2]
+
+            rs = jax.lax.cond(last, closing, lambda rs: rs, rs)
+        return rs, lines
 
     if batched:
         chunk = sharding.sharded_batch(
-            jax.vmap(chunk, in_axes=(0, 0, None, None, None)), mesh, (0, 1)
+            jax.vmap(chunk, in_axes=(0, 0, None, None, None, None)), mesh, (0, 1)
         )
     return jax.jit(chunk, out_shardings=sharding.replicated(mesh))
 
@@ -457,7 +514,20 @@ def state_to_tree(rs: RunState) -> dict[str, np.ndarray]:
         "snap_fitness": host(rs.snap_fitness),
         "snap_terms": host(rs.snap_terms),
         **{k: host(v) for k, v in es.items()},
+        **_hall_tree(rs),
     }
+
+
+def _hall_tree(rs: RunState) -> dict[str, np.ndarray]:
+    """The hall of fame's arrays, none without one (checkpoints of runs
+    without a hall are as before)."""
+    if rs.hof_n.shape[-1] == 0:
+        return {}
+    return {name: sharding.to_host(getattr(rs, name)) for name in HALL_FIELDS}
+
+
+# The hall of fame's fields of a RunState and a checkpoint.
+HALL_FIELDS = ("hof_genes", "hof_fitness", "hof_terms", "hof_n")
 
 
 def tree_to_state(tree: dict[str, np.ndarray]) -> RunState:
@@ -474,11 +544,23 @@ def tree_to_state(tree: dict[str, np.ndarray]) -> RunState:
     )
     es = strategy.es_from_tree(tree)
     ga = strategy.ESState(**fields, es=es) if es else ssga.SSGAState(**fields)
+    if "hof_n" in tree:
+        hall = {name: jnp.asarray(tree[name]) for name in HALL_FIELDS}
+    else:  # no hall: empty ones, batched as the population
+        genes, terms = tree["genes"], tree["terms"]
+        lead = genes.shape[:-2]
+        hall = dict(
+            hof_genes=jnp.zeros((*lead, 0, genes.shape[-1]), jnp.float32),
+            hof_fitness=jnp.zeros((*lead, 0), jnp.float32),
+            hof_terms=jnp.zeros((*lead, 0, terms.shape[-1]), jnp.float32),
+            hof_n=jnp.zeros((*lead, 0), jnp.int32),
+        )
     return RunState(
         ga=ga,
         snap_genes=jnp.asarray(tree["snap_genes"]),
         snap_fitness=jnp.asarray(tree["snap_fitness"]),
         snap_terms=jnp.asarray(tree["snap_terms"]),
+        **hall,
     )
 
 
@@ -590,6 +672,7 @@ def preflight(
             cfg.evolution.seed,
             log=log if multihost.is_primary() else None,
             start=cfg.gene_start(),
+            physics=cfg.physics,
         )
         multihost.check_same("seed populations", seed_record)
         if multihost.is_primary():
@@ -844,6 +927,7 @@ def resume(
                     new.evolution.seed,
                     log=log if multihost.is_primary() else None,
                     start=new.gene_start(),
+                    physics=new.physics,
                 )
         return _drive(
             run_dir,
@@ -1012,7 +1096,7 @@ def _loop(
     while gen < stop_at and signum is None:
         stop, draw, fresh = _chunk_plan(cfg, gen, stop_at)
         rs, metrics = chunk(rs, fparams, jnp.int32(stop), jnp.int32(draw),
-                            jnp.bool_(fresh))  # fmt: skip
+                            jnp.bool_(fresh), jnp.bool_(stop == total))  # fmt: skip
         metrics = jax.tree.map(sharding.to_host, metrics)
         tree = state_to_tree(rs)
         new_gen = int(tree["generation"].reshape(-1)[0])

@@ -318,8 +318,17 @@ def state_spec(cfg: config.RunConfig, n_runs: int | None) -> dict[str, list]:
     key_shape = list(jax.random.key_data(jax.random.key(0)).shape)
     es_cfg = strategy.from_evolution(cfg.evolution)
     es = {} if es_cfg is None else strategy.spec(es_cfg, g, lead)
+    ph = cfg.physics
+    h = ph.hall_of_fame if ph.three_d and ph.redraw_every else 0
+    hall = {} if not h else {
+        "hof_fitness": [lead + [h], "<f4"],
+        "hof_genes": [lead + [h, g], "<f4"],
+        "hof_n": [lead + [h], "<i4"],
+        "hof_terms": [lead + [h, t], "<f4"],
+    }  # fmt: skip
     return {
         **es,
+        **hall,
         "fitness": [lead + [n], "<f4"],
         "generation": [lead, "<i4"],
         "genes": [lead + [n, g], "<f4"],
@@ -428,6 +437,9 @@ class Population:
             for a single run.
         skipped: ``(generation, reason)`` of each newer checkpoint that did not
             verify (``checkpoint.restore``).
+        hall, hall_fitness: a single run's hall of fame (``physics.hall_of_fame``)
+            with a member: its genomes float32[H', G] by mean fitness, best
+            first, and those means; None otherwise.
     """
 
     generation: int
@@ -435,6 +447,8 @@ class Population:
     fitness: np.ndarray
     names: list[str] | None
     skipped: list[tuple[int, str]]
+    hall: np.ndarray | None = None
+    hall_fitness: np.ndarray | None = None
 
     def members(self) -> list[tuple[str, np.ndarray, np.ndarray]]:
         """``[(member name, genes[N, G], fitness[N])]``; the name is ``""`` for
@@ -467,15 +481,33 @@ def read_population(run_dir: Path) -> Population | None:
                 str(r.get("name", i)) if isinstance(r, dict) else str(i)
                 for i, r in enumerate(runs)
             ]
-    return Population(int(gen), genes, fit, names, list(skipped))
+    hall = hall_fit = None
+    n = tree.get("hof_n")
+    if n is not None and genes.ndim == 2 and np.any(np.asarray(n) > 0):
+        n = np.asarray(n)
+        means = np.asarray(tree["hof_fitness"], np.float32)[n > 0] / n[n > 0]
+        order = np.argsort(means, kind="stable")
+        hall = np.asarray(tree["hof_genes"], np.float32)[n > 0][order]
+        hall_fit = means[order]
+    return Population(int(gen), genes, fit, names, list(skipped), hall, hall_fit)
 
 
 # --- seeding a run from another -------------------------------------------------
 
 
+def _layout(physics: dict, g: int) -> tuple[str, int, int]:
+    """``(feedback spec, feedback genes, command genes)`` of a genome of ``g``
+    genes under a config.json's ``physics`` table (or a ``PhysicsConfig``'s
+    dict); the feedback genes are what the width leaves (a negative count: a
+    width the layout cannot hold)."""
+    spec = str(physics.get("feedback", "none"))
+    c = command.N_GENES if physics.get("commands") is True else 0
+    return spec, g - genome.N_GENES - c, c
+
+
 def seed_population(
     src: Path, n: int, bounds, seed: int, log: Callable[[str], None] | None = None,
-    start=None,
+    start=None, physics=None,
 ) -> tuple[np.ndarray, dict[str, Any]]:  # fmt: skip
     """The ``n`` best genomes of run folder ``src``'s newest good checkpoint
     (``--init-from``), best first, and what ``config.json`` records of them.
@@ -483,13 +515,17 @@ def seed_population(
     ``bounds`` is the run's ``(low[G], high[G])`` (``RunConfig.gene_bounds``).
     A source with fewer than ``n`` genomes gives all of them; the rest are
     drawn uniformly within the bounds (``genome.sample_in`` with a key from
-    ``seed``). A source of 53 genes seeds a run with evolved feedback gains
-    (G > 53): its gaits are taken with every gain at 0 (each walks as it did,
-    open loop; mutation moves the gains from there), or at ``start[53:]``
-    (``RunConfig.gene_start``: a steering run's command gains start at
-    ``command.GENE_START``, which leave the gait at the neutral command as it
-    was); a source with gains
-    seeds a run without them by its 53 gait genes. The
+    ``seed``). The genes are copied by layout (``physics``, the run's
+    ``PhysicsConfig``, against the source's config.json): the 53 gait genes
+    always, the evolved feedback gains where both have the same feedback
+    spec, the command gains where both steer; any other gene starts at 0
+    (a feedback gain at 0 walks the gait open loop as it did; mutation moves
+    it from there) or at ``start`` (``RunConfig.gene_start``: a steering
+    run's command gains start at ``command.GENE_START``, which leave the gait
+    at the neutral command as it was). Without ``physics`` the run is taken
+    to have the source's feedback spec and no commands. A source with a hall
+    of fame (``physics.hall_of_fame``) gives its members first, best mean
+    first (best.json's genome leads), then its population. The
     source must be a single run (a sweep's runs share one stacked
     checkpoint: seed from one run). Newer checkpoints that do not verify
     are passed over for the newest good one, and ``log`` says so in one line.
@@ -519,22 +555,34 @@ def seed_population(
         raise ConfigError(f"--init-from: {src} has no checkpoint to seed from")
     gen, genes, fit = pop.generation, pop.genes, pop.fitness
     g_src = genes.shape[1] if genes.ndim == 2 else -1
-    # 53 seeds any run and any run seeds 53; a run with feedback gains seeds
-    # the same run with command gains too (these start at 0).
-    fits = g_src == g_run or min(g_src, g_run) == genome.N_GENES or (
-        g_run - g_src == command.N_GENES and g_src > genome.N_GENES
-    )
-    if genes.ndim != 2 or not fits or fit.shape != (genes.shape[0],):
+    src_ph = record["config"].get("physics")
+    spec_s, f_s, c_s = _layout(src_ph if isinstance(src_ph, dict) else {}, g_src)
+    if physics is None:
+        spec_r, f_r, c_r = spec_s, g_run - genome.N_GENES, 0
+    else:
+        spec_r, f_r, c_r = _layout(dataclasses.asdict(physics), g_run)
+    if genes.ndim != 2 or f_s < 0 or f_r < 0 or fit.shape != (genes.shape[0],):
         raise ConfigError(
             f"--init-from: {src}'s genomes have shape {list(genes.shape)}; this "
             f"run's have {g_run} genes"
         )
     order = np.argsort(fit, kind="stable")
-    take = min(n, len(genes))
-    out = genes[order[:take], : min(g_src, g_run)]
-    if g_run > g_src:  # the new genes start at ``start`` (0 without it)
-        pad = np.zeros(g_run - g_src, np.float32) if start is None else start[g_src:]
-        out = np.concatenate([out, np.broadcast_to(pad, (take, g_run - g_src))], axis=1)
+    ranked, hall = genes[order], 0
+    if pop.hall is not None:  # the hall's members lead, best mean first
+        ranked, hall = np.concatenate([pop.hall, ranked]), len(pop.hall)
+    take = min(n, len(ranked))
+    chosen = ranked[:take]
+    base = np.zeros(g_run, np.float32) if start is None else np.asarray(start)
+    out = np.array(np.broadcast_to(base, (take, g_run)), np.float32)
+    n0 = genome.N_GENES
+    out[:, :n0] = chosen[:, :n0]
+    kept = ["gait"]
+    if f_s and f_s == f_r and spec_s == spec_r:
+        out[:, n0 : n0 + f_r] = chosen[:, n0 : n0 + f_s]
+        kept.append("feedback")
+    if c_s and c_r:
+        out[:, n0 + f_r :] = chosen[:, n0 + f_s :]
+        kept.append("commands")
     if take < n:
         fill = genome.sample_in(jax.random.key(seed), n - take, low, high)
         out = np.concatenate([out, np.asarray(fill, np.float32)])
@@ -543,10 +591,15 @@ def seed_population(
         "generation": int(gen),
         "taken": int(take),
         "sampled": int(n - take),
-        "source_best_fitness": float(fit[order[0]]),
+        "source_best_fitness": float(
+            pop.hall_fitness[0] if hall else fit[order[0]]
+        ),
     }
-    if g_src != g_run:
+    if hall:
+        record_out["from_hall_of_fame"] = int(min(hall, take))
+    if g_src != g_run or f_s != f_r or c_s != c_r:
         record_out["source_genes"] = int(g_src)
+        record_out["genes_kept"] = kept
     if pop.skipped and log is not None:  # config.json records the generation
         newer = ", ".join(f"{s} ({why})" for s, why in pop.skipped)
         log(
