@@ -3,6 +3,7 @@
 Tiny: populations of 6, 2-3 starts, horizons of 0.3-0.5 s, MuJoCo C.
 """
 
+import dataclasses
 import functools
 import json
 from pathlib import Path
@@ -176,20 +177,34 @@ def test_hall_update_ranks_means_and_skips_clones():
     np.testing.assert_allclose(np.asarray(halloffame.mean(fh, nh)), [0.3, 0.75])
 
 
+def hall_cfg(h=2):
+    """``tiny`` with a hall of ``h``, 6 generations and chunks of one
+    generation: the last block (generations 4-5) takes two chunks, and only
+    the run's last chunk may close the hall."""
+    cfg = tiny(hall_of_fame=h)
+    return dataclasses.replace(
+        cfg,
+        run=dataclasses.replace(cfg.run, chunk=1),
+        evolution=dataclasses.replace(cfg.evolution, generations=6),
+    )
+
+
 @pytest.fixture(scope="module")
 def hall_run(tmp_path_factory):
     path = tmp_path_factory.mktemp("hall") / "run"
-    evolution.evolve(tiny(hall_of_fame=2), path, **quiet())
+    evolution.evolve(hall_cfg(), path, **quiet())
     return path
 
 
-def test_hall_of_fame_leaves_the_search_alone(hall_run, redrawn):
-    """The same run with a hall: the same metrics and final population, bit
-    for bit; only best.json's choice may differ."""
+def test_hall_of_fame_leaves_the_search_alone(hall_run, tmp_path):
+    """The same run without a hall: the same metrics and final population,
+    bit for bit; only best.json's choice may differ."""
+    plain = tmp_path / "plain"
+    evolution.evolve(hall_cfg(0), plain, **quiet())
     assert (hall_run / "metrics.jsonl").read_text() == (
-        redrawn / "metrics.jsonl"
+        plain / "metrics.jsonl"
     ).read_text()
-    a = checkpoint.restore(redrawn / "checkpoints")[1]
+    a = checkpoint.restore(plain / "checkpoints")[1]
     b = checkpoint.restore(hall_run / "checkpoints")[1]
     assert set(b) - set(a) == set(evolution.HALL_FIELDS)
     for k in a:
@@ -199,9 +214,9 @@ def test_hall_of_fame_leaves_the_search_alone(hall_run, redrawn):
 def test_hall_scores_are_sums_over_the_last_draws(hall_run):
     """A member walked on n draws holds the evaluator's scores summed over the
     last n (a member joins with the block that ended and the new one, then
-    gains one a block; 5 generations in blocks of 2 end with draw 3, after
-    the last block's draw 2); best.json is the best mean."""
-    cfg = tiny(hall_of_fame=2)
+    gains one a block; 6 generations in blocks of 2 end with draw 3, after
+    the last block's draw 2, once); best.json is the best mean."""
+    cfg = hall_cfg()
     tree = checkpoint.restore(hall_run / "checkpoints")[1]
     n = tree["hof_n"]
     assert np.all(n >= 2) and np.all(n <= 4)
@@ -228,7 +243,7 @@ def test_hall_scores_are_sums_over_the_last_draws(hall_run):
 
 def test_resumed_hall_run_equals_uninterrupted(tmp_path, hall_run):
     part = tmp_path / "part"
-    evolution.evolve(tiny(hall_of_fame=2), part, until=2, **quiet())
+    evolution.evolve(hall_cfg(), part, until=2, **quiet())
     evolution.resume(part, until=4, **quiet())
     assert evolution.resume(part, **quiet()).status == "finished"
     a = checkpoint.restore(hall_run / "checkpoints")[1]

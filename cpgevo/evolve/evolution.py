@@ -1095,8 +1095,11 @@ def _loop(
     signum = stopper.adopt()
     while gen < stop_at and signum is None:
         stop, draw, fresh = _chunk_plan(cfg, gen, stop_at)
+        # The chunk that ends the run (it does run.chunk generations or up
+        # to ``stop``, whichever comes first) closes the hall of fame.
+        last = min(stop, gen + cfg.run.chunk) >= total
         rs, metrics = chunk(rs, fparams, jnp.int32(stop), jnp.int32(draw),
-                            jnp.bool_(fresh), jnp.bool_(stop == total))  # fmt: skip
+                            jnp.bool_(fresh), jnp.bool_(last))  # fmt: skip
         metrics = jax.tree.map(sharding.to_host, metrics)
         tree = state_to_tree(rs)
         new_gen = int(tree["generation"].reshape(-1)[0])
