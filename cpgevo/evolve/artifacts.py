@@ -30,7 +30,7 @@ from cpgevo.errors import (
     InputFileError,
     MissingPathError,
 )
-from cpgevo.evolve import checkpoint
+from cpgevo.evolve import checkpoint, halloffame
 from cpgevo.evolve.runfolder import (
     BEST_FILE,
     CHECK_FILE,
@@ -105,18 +105,17 @@ def _chosen(one: dict, names, log):
     draws, and the population's best on the last draw beside it)."""
     fit = one["fitness"]
     b = int(np.argmin(fit))
-    n = one.get("hof_n")
-    if n is None or not np.any(n > 0):
+    order, means = halloffame.ranked(one.get("hof_fitness", []), one.get("hof_n", []))
+    if not len(order):
         return one["genes"][b], float(fit[b]), one["terms"][b], {}
-    means = np.where(n > 0, one["hof_fitness"] / np.maximum(n, 1), np.inf)
-    h = int(np.argmin(means))
+    n = one["hof_n"]
+    h = int(order[0])
     record = {
         "hall_of_fame": {
             "draws": int(n[h]),
             "members": [
-                {"draws": int(k), "fitness": float(f)}
-                for k, f in zip(n, means, strict=True)
-                if k > 0
+                {"draws": int(n[i]), "fitness": float(f)}
+                for i, f in zip(order, means, strict=True)
             ],
             "last_draw_best": {
                 "fitness": float(fit[b]),
@@ -127,11 +126,11 @@ def _chosen(one: dict, names, log):
         }
     }
     log(
-        f"hall of fame: best.json is the best mean fitness {means[h]:.4g} over "
+        f"hall of fame: best.json is the best mean fitness {means[0]:.4g} over "
         f"{int(n[h])} draws (the population's best on the last draw alone: "
         f"{float(fit[b]):.4g})"
     )
-    return one["hof_genes"][h], float(means[h]), one["hof_terms"][h] / n[h], record
+    return one["hof_genes"][h], float(means[0]), one["hof_terms"][h] / n[h], record
 
 
 def robot_record(fconfig) -> dict:

@@ -154,6 +154,13 @@ class RunConfig:
         p = self.physics
         return genome.N_GENES + p.n_feedback_genes + p.n_command_genes
 
+    @property
+    def hall_size(self) -> int:
+        """H of the run's hall of fame (``[physics] hall_of_fame``), 0 for
+        none (the physics config allows H > 0 only with fresh draws, so only
+        in 3-D)."""
+        return 0 if self.physics is None else self.physics.hall_of_fame
+
     def gene_start(self):
         """``start[G]`` float32: where the genes after the 53 start when a run
         is seeded from one without them (``--init-from``): 0 for each evolved

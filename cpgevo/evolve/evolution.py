@@ -239,7 +239,7 @@ def _initial_fn(
         fit, terms = evaluate(genes, fparams)
         fit = jnp.where(jnp.isfinite(fit), fit, worst).astype(jnp.float32)
         ga = _search(cfg)[0](key_ga, genes, fit, terms)
-        h = _hall_size(cfg)
+        h = cfg.hall_size
         return RunState(
             ga=ga,
             snap_genes=jnp.zeros((3, genes.shape[1]), jnp.float32),
@@ -285,11 +285,6 @@ def _redraw_every(cfg: config.RunConfig) -> int:
     """R of a 3-D run's fresh draws (``physics.redraw_every``), 0 for none."""
     ph = cfg.physics
     return ph.redraw_every if ph is not None and ph.three_d else 0
-
-
-def _hall_size(cfg: config.RunConfig) -> int:
-    """H of a run's hall of fame (``physics.hall_of_fame``), 0 for none."""
-    return cfg.physics.hall_of_fame if _redraw_every(cfg) else 0
 
 
 def _last_draw(cfg: config.RunConfig) -> int:
@@ -351,7 +346,7 @@ def _chunk_fn(cfg: config.RunConfig, evaluator: Evaluator, batched: bool):
     log_every, worst = cfg.run.log_every, fitness.WORST_FITNESS
     mesh = _chunk_mesh(cfg, batched)
     width, length = _speculative_width(cfg, batched), cfg.run.chunk
-    redraw, hall = _redraw_every(cfg), _hall_size(cfg)
+    redraw, hall = _redraw_every(cfg), cfg.hall_size
 
     def record(rs: RunState, ga: ssga.SSGAState, m: dict):
         """The generation just done: its snapshots and its metrics line."""

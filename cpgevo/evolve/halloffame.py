@@ -19,13 +19,14 @@ best means stay. After the last generation the driver walks the hall and the
 population on one more draw that no block used, so that every genome
 returned was scored on at least two draws.
 
-Pure ``jax.numpy`` on arrays; empty slots have ``n = 0`` (their genes are
-placeholders) and rank last.
+Pure ``jax.numpy`` on arrays (``ranked``: NumPy, for the host); empty slots
+have ``n = 0`` (their genes are placeholders) and rank last.
 """
 
 from __future__ import annotations
 
 import jax.numpy as jnp
+import numpy as np
 
 
 def mean(total, n):
@@ -34,6 +35,17 @@ def mean(total, n):
     n = n.reshape(n.shape + (1,) * (total.ndim - n.ndim))
     fill = jnp.inf if total.ndim == 1 else 0.0
     return jnp.where(n > 0, total / jnp.maximum(n, 1), fill)
+
+
+def ranked(total, n) -> tuple[np.ndarray, np.ndarray]:
+    """The filled members of a hall read back on the host (a checkpoint's
+    ``hof_fitness[H]`` and ``hof_n[H]``, or empty ones): their indices best
+    mean first (a stable sort) and those means, float32."""
+    total, n = np.asarray(total, np.float32), np.asarray(n)
+    filled = np.flatnonzero(n > 0)
+    means = total[filled] / n[filled]
+    order = np.argsort(means, kind="stable")
+    return filled[order], means[order]
 
 
 def placeholders(genes_h, n, genes):

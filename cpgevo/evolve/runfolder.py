@@ -41,7 +41,7 @@ import numpy as np
 import cpgevo
 from cpgevo.cpg import command, genome
 from cpgevo.errors import CheckpointError, ConfigError, MissingPathError
-from cpgevo.evolve import checkpoint, config, multihost, ssga, strategy
+from cpgevo.evolve import checkpoint, config, halloffame, multihost, ssga, strategy
 
 CONFIG_FILE = "config.json"
 METRICS_FILE = "metrics.jsonl"
@@ -318,8 +318,7 @@ def state_spec(cfg: config.RunConfig, n_runs: int | None) -> dict[str, list]:
     key_shape = list(jax.random.key_data(jax.random.key(0)).shape)
     es_cfg = strategy.from_evolution(cfg.evolution)
     es = {} if es_cfg is None else strategy.spec(es_cfg, g, lead)
-    ph = cfg.physics
-    h = ph.hall_of_fame if ph.three_d and ph.redraw_every else 0
+    h = cfg.hall_size
     hall = {} if not h else {
         "hof_fitness": [lead + [h], "<f4"],
         "hof_genes": [lead + [h, g], "<f4"],
@@ -482,13 +481,11 @@ def read_population(run_dir: Path) -> Population | None:
                 for i, r in enumerate(runs)
             ]
     hall = hall_fit = None
-    n = tree.get("hof_n")
-    if n is not None and genes.ndim == 2 and np.any(np.asarray(n) > 0):
-        n = np.asarray(n)
-        means = np.asarray(tree["hof_fitness"], np.float32)[n > 0] / n[n > 0]
-        order = np.argsort(means, kind="stable")
-        hall = np.asarray(tree["hof_genes"], np.float32)[n > 0][order]
-        hall_fit = means[order]
+    if "hof_n" in tree and genes.ndim == 2:
+        order, means = halloffame.ranked(tree["hof_fitness"], tree["hof_n"])
+        if len(order):
+            hall = np.asarray(tree["hof_genes"], np.float32)[order]
+            hall_fit = means
     return Population(int(gen), genes, fit, names, list(skipped), hall, hall_fit)
 
 
@@ -496,10 +493,10 @@ def read_population(run_dir: Path) -> Population | None:
 
 
 def _layout(physics: dict, g: int) -> tuple[str, int, int]:
-    """``(feedback spec, feedback genes, command genes)`` of a genome of ``g``
-    genes under a config.json's ``physics`` table (or a ``PhysicsConfig``'s
-    dict); the feedback genes are what the width leaves (a negative count: a
-    width the layout cannot hold)."""
+    """``(feedback spec, feedback genes, command genes)`` of a source's genome
+    of ``g`` genes under its config.json's ``physics`` table; the feedback
+    genes are what the width leaves (a negative count: a width the layout
+    cannot hold, a hand-edited or foreign checkpoint)."""
     spec = str(physics.get("feedback", "none"))
     c = command.N_GENES if physics.get("commands") is True else 0
     return spec, g - genome.N_GENES - c, c
@@ -560,7 +557,8 @@ def seed_population(
     if physics is None:
         spec_r, f_r, c_r = spec_s, g_run - genome.N_GENES, 0
     else:
-        spec_r, f_r, c_r = _layout(dataclasses.asdict(physics), g_run)
+        spec_r, f_r, c_r = (physics.feedback, physics.n_feedback_genes,
+                            physics.n_command_genes)  # fmt: skip
     if genes.ndim != 2 or f_s < 0 or f_r < 0 or fit.shape != (genes.shape[0],):
         raise ConfigError(
             f"--init-from: {src}'s genomes have shape {list(genes.shape)}; this "
