@@ -13,6 +13,8 @@ fatal; XLA flags stay per process):
   and 128 robots (a quick3d generation: 16 children x 8 starts);
 - ``benchmarks.scaling``: throughput against N and against the device count,
   with the FLOPs roofline, and ``docs/scaling_curves.png``;
+- ``benchmarks.processes3d``: a short 3-D run (MuJoCo C) on two processes
+  under ``jax.distributed`` against one, free and pinned to a core each;
 - the GPU section: the scaling and population benchmarks again with
   ``JAX_PLATFORMS=cuda`` where a GPU is present; a note where not.
 
@@ -230,6 +232,15 @@ def summary_table(results: dict) -> list[str]:
                 f"| {d['rate']:,.0f} genome-steps/s | 1 device {dev[0]['rate']:,.0f} "
                 f"| {d['rate'] / dev[0]['rate']:.2f}x |"
             )
+    p3 = results.get("processes3d", {}).get("result", {}).get("rows", {})
+    for name, base in (("2 processes", "1 process"),
+                       ("2 processes, pinned", "1 process, pinned")):  # fmt: skip
+        if name in p3 and base in p3:
+            r, b = p3[name]["rate"], p3[base]["rate"]
+            out.append(
+                f"| 3-D run (MuJoCo C), {name} | {r:.3f} generations/s "
+                f"| {base} {b:.3f} | {r / b:.2f}x |"
+            )
     return out
 
 
@@ -271,6 +282,8 @@ def render(
         + " ".join(EVALUATOR3D_ARGS)
         + "`)",
         "scaling": "Scaling and roofline (`benchmarks/scaling.py`)",
+        "processes3d": "3-D run on several processes (`python -m "
+        "benchmarks.processes3d`)",
         "gpu": "GPU",
     }
     for name, title in titles.items():
@@ -290,7 +303,8 @@ def render(
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    names = ("population", "evolution", "humanoid", "evaluator3d", "scaling", "gpu")
+    names = ("population", "evolution", "humanoid", "evaluator3d", "scaling",
+             "processes3d", "gpu")  # fmt: skip
     p.add_argument("--only", nargs="+", choices=names, default=list(names))
     p.add_argument("--out", default=str(DOC), help="page to write (docs/...)")
     args = p.parse_args(argv)
@@ -316,6 +330,10 @@ def main(argv=None) -> int:
         elif name == "scaling":
             code = SCALING.format(quick=False, plot=str(PLOT), name=PLOT.name)
             results[name] = _run(code, 900, cpu_env)
+        elif name == "processes3d":
+            results[name] = _run(
+                ["benchmarks.processes3d", "--json"], 900, cpu_env, module=True
+            )
         elif name == "gpu":
             if gpu_present():
                 gpu = {"JAX_PLATFORMS": "cuda"}

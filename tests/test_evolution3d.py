@@ -6,13 +6,8 @@ MJX itself is the subject.
 """
 
 import json
-import os
-import subprocess
-import sys
-import textwrap
 from pathlib import Path
 
-import jax
 import numpy as np
 import pytest
 
@@ -555,74 +550,6 @@ def test_cli_bad_physics_is_one_line(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "evolved gains are genes" in err[0]
     assert not (tmp_path / "w").exists()
-
-
-# -- devices ---------------------------------------------------------------------------
-
-DEVICES = textwrap.dedent(
-    """
-    import json, os, sys
-    os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=" + sys.argv[1]
-    import jax
-    jax.config.update("jax_compilation_cache_dir", sys.argv[3])
-    sys.path.insert(0, sys.argv[4])
-    from test_evolution3d import tiny3d, quiet
-    from cpgevo.evolve import checkpoint, evolution
-    out = {"devices": jax.device_count()}
-    for name, fb in (("open", "none"), ("closed", "roll:hip_roll:evolve")):
-        cfg = tiny3d(evolution={"population": 7, "children": 4}, run={"devices": 0},
-                     physics={"feedback": fb})
-        path = os.path.join(sys.argv[2], name)
-        evolution.evolve(cfg, path, **quiet())
-        best = json.load(open(os.path.join(path, "best.json")))
-        tree = checkpoint.restore(os.path.join(path, "checkpoints"), step=0)[1]
-        out[name] = {"fitness": best["fitness"], "genes": best["genes"],
-                     "initial": tree["fitness"].tolist()}
-    print("RESULT " + json.dumps(out))
-    """
-)
-
-
-def test_3d_run_on_one_and_four_devices(tmp_path):
-    """7 genomes and k = 4 children split over 4 forced devices: the same run,
-    open loop and closed (an evolved feedback gain: MuJoCo C called from
-    inside the scan every cycle). The MuJoCo C walks are gathered into
-    one host call (each row is computed
-    alone, in float64); the JAX scoring around them is partitioned and may
-    round a float32 sum differently (measured: 3.5e-8 in a fitness of 0.038).
-    A walk's physics is chaotic, so over longer horizons an ulp can grow into a
-    different walk: the tiny horizon keeps this a test of the plumbing."""
-    cache = jax.config.jax_compilation_cache_dir or ""
-    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
-    env["JAX_PLATFORMS"] = "cpu"
-    out = {}
-    for n in (1, 4):
-        proc = subprocess.run(
-            [sys.executable, "-c", DEVICES, str(n), str(tmp_path / str(n)), cache,
-             str(Path(__file__).parent)],
-            capture_output=True, text=True, env=env, timeout=600,
-        )  # fmt: skip
-        assert proc.returncode == 0, proc.stderr[-3000:]
-        line = [x for x in proc.stdout.splitlines() if x.startswith("RESULT ")][-1]
-        out[n] = json.loads(line[len("RESULT ") :])
-    assert (out[1]["devices"], out[4]["devices"]) == (1, 4)
-    for name in ("open", "closed"):  # open loop, and closed (feedback genes)
-        one, four = out[1][name], out[4][name]
-        np.testing.assert_allclose(one["initial"], four["initial"], rtol=1e-6)
-        # The SSGA's mutation rounds a fused multiply-add apart in the
-        # partitioned program (a few genes one ulp apart, as for the planar
-        # runs: test_sharding.py, docs/scaling.md).
-        np.testing.assert_allclose(one["genes"], four["genes"], rtol=0, atol=1e-6)
-        assert one["fitness"] == pytest.approx(four["fitness"], rel=1e-6)
-
-
-def test_c_physics_refuses_several_processes():
-    cfg = tiny3d()
-    physics.check_processes(cfg.physics, 1)
-    physics.check_processes(config.preset("quick").physics, 4)  # planar: fine
-    with pytest.raises(ConfigError, match='impl = "mjx"'):
-        physics.check_processes(cfg.physics, 2)
-    physics.check_processes(tiny3d(physics={"impl": "mjx"}).physics, 2)
 
 
 def test_show_reports_a_corrupt_walk_check(tmp_path, run3d):

@@ -181,6 +181,69 @@ seed = 4
         np.testing.assert_array_equal(sa[k], sb[k], err_msg=k)
 
 
+# A tiny 3-D run with every host call a run can make: closed loop (feedback, a
+# MuJoCo C call per control cycle), fresh draws of starts and disturbances
+# (host callbacks too), a hall of fame; 7 genomes and k = 3 padded to 8 and 4.
+CONFIG_3D = """\
+preset = "quick3d"
+[evolution]
+population = 7
+children = 3
+generations = 4
+seed = 2
+[run]
+chunk = 2
+checkpoint_every = 2
+log_every = 1
+figures = false
+[fitness]
+warmup_steps = 10
+[physics]
+seconds = 0.3
+starts = 2
+impl = "c"
+feedback = "roll:hip_roll:evolve"
+redraw_every = 2
+hall_of_fame = 2
+push_impulse = 1.5
+push_window = [0.05, 0.15]
+mass_range = 0.1
+latency = 1
+"""
+
+
+@pytest.mark.slow
+def test_a_3d_mujoco_c_run_on_two_processes(setup):
+    """Each process walks its own rows in its own MuJoCo C on one device
+    (``sharding.local_batch`` on ``process_mesh``): the two-process run is the
+    one-process run within float32 rounding, and one process uses one device
+    whatever it has (two forced devices give the 1-device run to the bit).
+
+    The two-process program rounds a few ulps apart: the SSGA's mutation is a
+    fused multiply-add in the 1-device program and not in a partitioned one
+    (docs/scaling.md); the tiny horizon keeps a walk's chaos from growing an
+    ulp into another walk, so this is a test of the plumbing."""
+    toml = setup / "c3d.toml"
+    toml.write_text(CONFIG_3D)
+    args = ["evolve", "--config", str(toml), "--no-progress"]
+    run, elsewhere = setup / "c3d-pair", setup / "absent3d" / "not-used"
+    (r0, _, err0), (r1, _, err1) = _wait(_start_pair(args, [run, elsewhere]))
+    assert (r0, r1) == (0, 0), err0[-3000:] + err1[-3000:]
+    assert not (setup / "absent3d").exists()
+    one, forced = setup / "c3d-one", setup / "c3d-forced"
+    _one_process(args, one, devices=1)
+    _one_process(args, forced, devices=2)
+    _same_run(one, forced)
+    a, b = _final_state(one), _final_state(run)
+    assert a.keys() == b.keys()
+    init_a = checkpoint.restore(one / "checkpoints", step=0)[1]["fitness"]
+    init_b = checkpoint.restore(run / "checkpoints", step=0)[1]["fitness"]
+    np.testing.assert_allclose(init_a, init_b, rtol=1e-6)
+    np.testing.assert_allclose(a["genes"], b["genes"], rtol=0, atol=1e-6)
+    np.testing.assert_allclose(a["hof_fitness"], b["hof_fitness"], rtol=1e-5)
+    np.testing.assert_array_equal(a["hof_n"], b["hof_n"])
+
+
 @pytest.mark.slow
 def test_a_signal_to_one_process_stops_both_and_resume_is_exact(setup):
     args = ["evolve", "--config", str(setup / "g24.toml"), "--no-progress"]

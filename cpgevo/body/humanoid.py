@@ -355,6 +355,13 @@ def starts(robot: Robot, n: int, joint_noise: float = 0.0, push: float = 0.0,
     return qpos, qvel
 
 
+def _local():
+    """This process's first device: ``mjx.put_model`` / ``put_data`` default
+    to ``jax.devices()[0]``, which under ``jax.distributed`` is process 0's
+    (an array this process cannot read)."""
+    return jax.local_devices()[0]
+
+
 def _uncommitted(tree):
     """``tree`` with its arrays copied to uncommitted device arrays.
 
@@ -397,7 +404,9 @@ class HumanoidEnv:
         # Every physics option set: the model's own where the config leaves it.
         self.config = self.config.resolved(robot)
         self.mj_model = self.make_mj_model(self.config, self.robot)
-        self.mjx_model = _uncommitted(mjx.put_model(self.mj_model, impl="jax"))
+        self.mjx_model = _uncommitted(
+            mjx.put_model(self.mj_model, impl="jax", device=_local())
+        )
         self.feet = foot_geometry(self.robot, self.config.foot_clearance)
         fb = self.config.feedback
         self._feedback = (
@@ -420,7 +429,9 @@ class HumanoidEnv:
         data.ctrl[r.leg_actuator] = r.stand_qpos[r.leg_qpos_adr]
         data.ctrl[r.arm_actuator] = r.stand_qpos[r.arm_qpos_adr]
         mujoco.mj_forward(self.mj_model, data)
-        self.stand_data = _uncommitted(mjx.put_data(self.mj_model, data, impl="jax"))
+        self.stand_data = _uncommitted(
+            mjx.put_data(self.mj_model, data, impl="jax", device=_local())
+        )
 
     @staticmethod
     def make_mj_model(config: HumanoidConfig, robot: Robot) -> mujoco.MjModel:

@@ -326,17 +326,3 @@ def resolve_impl(impl: str) -> str:
 
         return "c" if jax.default_backend() == "cpu" else "mjx"
     return IMPL_ALIASES.get(impl, impl)
-
-
-def check_processes(physics: PhysicsConfig | None, n_processes: int) -> None:
-    """MuJoCo C runs in one host call of one process: with several processes
-    (``jax.distributed``) a 3-D run needs ``impl = "mjx"`` (untested beyond
-    one process otherwise). Raises ``ConfigError`` before anything is written."""
-    if physics is None or not physics.three_d or n_processes <= 1:
-        return
-    if resolve_impl(physics.impl) == "c":
-        raise ConfigError(
-            'physics.impl = "c" (MuJoCo C, the CPU default) runs in one host call '
-            f"and is not supported across {n_processes} processes; set "
-            '[physics] impl = "mjx"'
-        )

@@ -221,14 +221,14 @@ def _initial_fn(
     A 3-D population is evaluated ``children`` genomes at a time (its walks'
     working set), the planar one in one batch."""
     n, worst = cfg.evolution.population, fitness.WORST_FITNESS
-    mesh = sharding.make_mesh(cfg.run.devices)
+    mesh = _mesh(cfg)
     group = cfg.evolution.children if cfg.physics.three_d else n
 
     def evaluate_all(genes, fparams):
         return evaluator(genes, fparams, cfg.fitness, cfg.oscillator)
 
     if not batched:  # a sweep splits its runs instead (below)
-        evaluate_all = sharding.sharded_batch(evaluate_all, mesh)
+        evaluate_all = _split(cfg)(evaluate_all, mesh)
 
     def evaluate(genes, fparams):
         return _grouped(lambda g: evaluate_all(g, fparams), genes, group)
@@ -254,7 +254,7 @@ def _initial_fn(
     # The state comes out replicated (whole on every device and process).
     out = sharding.replicated(mesh)
     if batched:
-        init = sharding.sharded_batch(
+        init = _split(cfg)(
             jax.vmap(init), mesh, (0, 1, 2) if seeded else (0, 1)
         )
     if not seeded:
@@ -267,6 +267,31 @@ def _chunk_mesh(cfg: config.RunConfig, batched: bool):
     generation cannot be split), else ``run.devices`` of them."""
     if not batched and cfg.evolution.children == 1:
         return sharding.local_mesh()
+    return _mesh(cfg)
+
+
+def _host_walks(cfg: config.RunConfig) -> bool:
+    """A 3-D run in MuJoCo C: its walks are host calls, so it runs on one
+    device per process (``sharding.process_mesh``, whatever ``run.devices``
+    says), each process walking its own rows (``sharding.local_batch``) on
+    every core it may use (MuJoCo C's threads). Several devices of one
+    process would only split the JAX scoring, and their host calls at once
+    hang XLA:CPU (docs/scaling.md)."""
+    ph = cfg.physics
+    return ph is not None and ph.three_d and physics.resolve_impl(ph.impl) == "c"
+
+
+def _split(cfg: config.RunConfig):
+    """How a run's batches are split over its mesh: ``sharding.local_batch``
+    for :func:`_host_walks`, else ``sharding.sharded_batch``."""
+    return sharding.local_batch if _host_walks(cfg) else sharding.sharded_batch
+
+
+def _mesh(cfg: config.RunConfig):
+    """The mesh a run's batches are split over (``run.devices``; one device
+    per process for :func:`_host_walks`)."""
+    if _host_walks(cfg):
+        return sharding.process_mesh()
     return sharding.make_mesh(cfg.run.devices)
 
 
@@ -371,15 +396,16 @@ def _chunk_fn(cfg: config.RunConfig, evaluator: Evaluator, batched: bool):
     def chunk(rs: RunState, fparams, stop, draw, fresh, last):
         def on(draw):
             """The evaluator on ``draw`` (the run's one draw without redraws)."""
-            drawn = {"draw": draw} if redraw else {}
 
-            def evaluate_k(genes):
+            def evaluate_k(genes, fparams, draw):
+                drawn = {"draw": draw} if redraw else {}
                 fit, terms = evaluator(genes, fparams, cfg.fitness, cfg.oscillator,
                                        **drawn)  # fmt: skip
                 return jnp.where(jnp.isfinite(fit), fit, worst), terms
 
             # The k children are split over the devices; a sweep splits its runs.
-            return evaluate_k if batched else sharding.sharded_batch(evaluate_k, mesh)
+            split = evaluate_k if batched else _split(cfg)(evaluate_k, mesh)
+            return lambda genes: split(genes, fparams, draw)
 
         def walk_all(evaluate, rs):
             """The population and the hall of fame walked on one draw: the
@@ -432,7 +458,7 @@ def _chunk_fn(cfg: config.RunConfig, evaluator: Evaluator, batched: bool):
         return rs, lines
 
     if batched:
-        chunk = sharding.sharded_batch(
+        chunk = _split(cfg)(
             jax.vmap(chunk, in_axes=(0, 0, None, None, None, None)), mesh, (0, 1)
         )
     return jax.jit(chunk, out_shardings=sharding.replicated(mesh))
@@ -631,8 +657,7 @@ def preflight(
 
     1. the config's values (``config.validate``: a hand-built config too) and
        a ``sweep``'s members' fitness params;
-    2. the devices (``run.devices``) and the processes (``physics.check_processes``:
-       MuJoCo C runs in one);
+    2. the devices (``run.devices``);
     3. the host memory of ``n_runs`` runs (``memory.check_memory``, process 0);
     4. that every process has the same ``same = (what, value)``;
     5. the run folder ``init_from`` that seeds the population
@@ -651,7 +676,6 @@ def preflight(
         for r in sweep.runs:
             config.validate_fitness_params(r.fitness_params, f"sweep.runs.{r.name}")
     sharding.resolve_devices(cfg.run.devices)
-    physics.check_processes(cfg.physics, multihost.count())
     if local:
         check_memory(cfg, n_runs)
     else:
@@ -1054,7 +1078,7 @@ def _loop(
             f"cpgevo: evaluating the initial population of {cfg.evolution.population}"
             + (f" x {len(members)} runs" if batched else "")
         )
-        init_mesh = sharding.make_mesh(cfg.run.devices)
+        init_mesh = _mesh(cfg)
         args = (keys, fparams)
         if seed_genes is not None:
             genes0 = jnp.asarray(seed_genes, jnp.float32)

@@ -26,7 +26,10 @@ per host) ``jax.devices()`` lists every process's devices, so the mesh spans
 the hosts and each process feeds the same replicated inputs; ``n`` must then be
 a multiple of the process count and takes ``n / P`` devices of each process
 (every process runs every program, so each must own part of the mesh). Work
-that cannot be split runs on :func:`local_mesh`, one copy per process.
+that cannot be split runs on :func:`local_mesh`, one copy per process. Work
+walked by host callbacks (a 3-D run in MuJoCo C) runs on :func:`process_mesh`,
+one device per process, split by :func:`local_batch` so that each process's
+callbacks walk its own rows.
 """
 
 from __future__ import annotations
@@ -95,6 +98,14 @@ def local_mesh() -> Mesh:
     """A 1-device mesh on this process's first device: for work that cannot be
     split (a k = 1 run). With several processes each runs its own copy."""
     return _mesh(jax.local_devices()[:1])
+
+
+def process_mesh() -> Mesh:
+    """A mesh of each process's first device (one device per process): for
+    work walked by host callbacks (:func:`local_batch`), where a process's
+    own threads, not its devices, use its cores."""
+    procs = range(jax.process_count())
+    return _mesh([[d for d in jax.devices() if d.process_index == p][0] for p in procs])
 
 
 def batch_sharding(mesh: Mesh, ndim: int = 1) -> NamedSharding:
@@ -186,6 +197,50 @@ def sharded_batch(
             args[i] = b
         out = unpad(fn(*args), n)
         return _constrain(out, lambda x: replicated(mesh))
+
+    return wrapped
+
+
+def local_batch(
+    fn: Callable[..., Any], mesh: Mesh, batch_args: Sequence[int] = (0,)
+) -> Callable[..., Any]:
+    """:func:`sharded_batch` for a ``fn`` with host callbacks (MuJoCo C) on
+    several processes: each device runs ``fn`` on its own block of rows
+    (``jax.shard_map``), so its host callbacks run in its own process on its
+    rows alone. Under ``sharded_batch`` XLA places a callback on one device
+    with every row gathered there, which several processes cannot do.
+
+    Use it on a mesh of one device per process (:func:`process_mesh`): two
+    devices of one process calling back at once can hang XLA:CPU (seen here
+    on 2 cores: each callback runs on one of the runtime's worker threads and
+    waits for a copy of its inputs that needs a free one; one process with
+    several devices keeps ``sharded_batch``'s single callback).
+
+    The same contract as :func:`sharded_batch`: rows independent, every
+    output leaf leads with the batch axis, the batch padded to a multiple of
+    the devices (row B - 1 repeated) and unpadded, the other arguments and
+    the result replicated. On a 1-device mesh or for one row ``fn`` itself.
+    """
+    n_dev = mesh.devices.size
+
+    def wrapped(*args):
+        leaves = [x for i in batch_args for x in jax.tree.leaves(args[i])]
+        n = leaves[0].shape[0]
+        if n_dev == 1 or n == 1:
+            return fn(*args)
+        batch, _ = pad(tuple(args[i] for i in batch_args), n_dev)
+        args = list(args)
+        for i, b in zip(batch_args, batch, strict=True):
+            args[i] = b
+        specs = tuple(
+            PartitionSpec(AXIS) if i in batch_args else PartitionSpec()
+            for i in range(len(args))
+        )
+        blocks = jax.shard_map(
+            fn, mesh=mesh, in_specs=specs, out_specs=PartitionSpec(AXIS),
+            check_vma=False,
+        )(*args)  # fmt: skip
+        return _constrain(unpad(blocks, n), lambda x: replicated(mesh))
 
     return wrapped
 
