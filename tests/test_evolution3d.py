@@ -373,6 +373,12 @@ def test_bad_physics_config(section, message):
         tiny3d(physics=section)
 
 
+def test_a_push_may_end_with_the_walk():
+    """latest = seconds - 0.1 exactly (0.2 + 0.1 is 0.30000000000000004)."""
+    ph = tiny3d(physics={"push_impulse": 1.0, "push_window": [0.0, 0.2]}).physics
+    assert ph.seconds == 0.3 and tuple(ph.push_window) == (0.0, 0.2)
+
+
 def test_bad_disturbance_on_the_command_line_is_one_line(tmp_path, capsys):
     bad = tmp_path / "bad.toml"
     bad.write_text('preset = "quick3d"\n[physics]\nmass_range = 2.0\n')

@@ -232,7 +232,8 @@ class PhysicsConfig:
             raise ConfigError(f"physics.latency must be 0..5 cycles, got {lat!r}")
         w = tuple(self.push_window)
         ok = len(w) == 2 and all(np.isfinite(x) for x in w) and 0 <= w[0] <= w[1]
-        if not ok or (self.push_impulse > 0 and w[1] + 0.1 > self.seconds):
+        # 1e-9: a push that ends with the walk (0.2 + 0.1 > 0.3 in floats)
+        if not ok or (self.push_impulse > 0 and w[1] + 0.1 > self.seconds + 1e-9):
             raise ConfigError(
                 "physics.push_window must be [earliest, latest] s with "
                 f"0 <= earliest <= latest <= seconds - 0.1, got {list(w)}"
