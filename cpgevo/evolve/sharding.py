@@ -181,8 +181,7 @@ def sharded_batch(
     n_dev = mesh.devices.size
 
     def wrapped(*args):
-        leaves = [x for i in batch_args for x in jax.tree.leaves(args[i])]
-        n = leaves[0].shape[0]
+        n = _rows(args, batch_args)
         if n_dev == 1 or n == 1:
             return fn(*args)
         # Replicated first, so the split does not propagate back into what
@@ -192,13 +191,23 @@ def sharded_batch(
         )
         batch, _ = pad(batch, n_dev)
         batch = _constrain(batch, lambda x: batch_sharding(mesh, x.ndim))
-        args = list(args)
-        for i, b in zip(batch_args, batch, strict=True):
-            args[i] = b
-        out = unpad(fn(*args), n)
+        out = unpad(fn(*_with_batch(args, batch_args, batch)), n)
         return _constrain(out, lambda x: replicated(mesh))
 
     return wrapped
+
+
+def _rows(args, batch_args) -> int:
+    """The batch length: the leading axis of the first batch argument's leaf."""
+    return jax.tree.leaves([args[i] for i in batch_args])[0].shape[0]
+
+
+def _with_batch(args, batch_args, batch) -> list:
+    """``args`` with the ``batch_args`` positions replaced by ``batch``."""
+    args = list(args)
+    for i, b in zip(batch_args, batch, strict=True):
+        args[i] = b
+    return args
 
 
 def local_batch(
@@ -213,8 +222,8 @@ def local_batch(
     Use it on a mesh of one device per process (:func:`process_mesh`): two
     devices of one process calling back at once can hang XLA:CPU (seen here
     on 2 cores: each callback runs on one of the runtime's worker threads and
-    waits for a copy of its inputs that needs a free one; one process with
-    several devices keeps ``sharded_batch``'s single callback).
+    waits for a copy of its inputs that needs a free one; so a 3-D run in
+    MuJoCo C uses one device per process).
 
     The same contract as :func:`sharded_batch`: rows independent, every
     output leaf leads with the batch axis, the batch padded to a multiple of
@@ -224,14 +233,11 @@ def local_batch(
     n_dev = mesh.devices.size
 
     def wrapped(*args):
-        leaves = [x for i in batch_args for x in jax.tree.leaves(args[i])]
-        n = leaves[0].shape[0]
+        n = _rows(args, batch_args)
         if n_dev == 1 or n == 1:
             return fn(*args)
         batch, _ = pad(tuple(args[i] for i in batch_args), n_dev)
-        args = list(args)
-        for i, b in zip(batch_args, batch, strict=True):
-            args[i] = b
+        args = _with_batch(args, batch_args, batch)
         specs = tuple(
             PartitionSpec(AXIS) if i in batch_args else PartitionSpec()
             for i in range(len(args))
