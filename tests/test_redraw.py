@@ -255,6 +255,27 @@ def test_resumed_hall_run_equals_uninterrupted(tmp_path, hall_run):
     )
 
 
+def test_a_finished_hall_run_is_not_extended(tmp_path, hall_run, capsys):
+    """Its last chunk walked the hall on the draw after the last block, which
+    more generations would walk again: refused in one line, nothing written."""
+    import shutil
+
+    from cpgevo import cli
+
+    done = tmp_path / "done"
+    shutil.copytree(hall_run, done)
+    before = {p.name: p.read_bytes() for p in done.iterdir() if p.is_file()}
+    steps = checkpoint.list_steps(done / "checkpoints")
+    with pytest.raises(ConfigError, match="finished with a hall of fame") as e:
+        evolution.resume(done, generations=8, **quiet())
+    assert "\n" not in str(e.value) and "--init-from" in str(e.value)
+    assert cli.main(["resume", str(done), "--generations", "8"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "finished with a hall of fame" in err[0]
+    assert {p.name: p.read_bytes() for p in done.iterdir() if p.is_file()} == before
+    assert checkpoint.list_steps(done / "checkpoints") == steps
+
+
 @pytest.mark.parametrize(
     "values, message",
     [

@@ -903,6 +903,7 @@ def resume(
                     f"{run_dir} is at generation {gen}; evolution.generations "
                     f"({new.evolution.generations}) must be at least that"
                 )
+            _check_extension(run_dir, stored, new, gen)
             done = gen == new.evolution.generations
             again = " (finished: writing best.json and the figures again)"
             log(f"cpgevo: resuming {run_dir} from generation {gen}" + again * done)
@@ -960,6 +961,20 @@ def resume(
             evaluator=evaluator,
             log=log,
             seed_genes=seed_genes,
+        )
+
+
+def _check_extension(run_dir: Path, stored, new, gen: int) -> None:
+    """A finished run with a hall of fame cannot go on for more generations:
+    its last chunk walked the hall on draw ``_last_draw``, which the blocks
+    after it would walk again (every member's sum counting that draw twice).
+    An interrupted one can (its hall was not closed). ConfigError, one line."""
+    total = stored.evolution.generations
+    if new.hall_size and gen == total and new.evolution.generations > total:
+        raise ConfigError(
+            f"{run_dir} finished with a hall of fame (its last walk used draw "
+            f"{_last_draw(stored)}, which generations after {total} would walk "
+            f"again); start a longer run from it: cpgevo evolve --init-from {run_dir}"
         )
 
 
