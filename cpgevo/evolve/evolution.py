@@ -264,7 +264,7 @@ def _initial_fn(
 
 def _chunk_mesh(cfg: config.RunConfig, batched: bool):
     """The devices a chunk runs on: one device for a k = 1 run (one child per
-    generation cannot be split), else ``run.devices`` of them."""
+    generation cannot be split), else the run's mesh (:func:`_mesh`)."""
     if not batched and cfg.evolution.children == 1:
         return sharding.local_mesh()
     return _mesh(cfg)
