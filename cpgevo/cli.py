@@ -883,7 +883,9 @@ def _add_steer(sub):
         "true in MuJoCo C, its commands chosen each cycle: fixed (--speed, "
         "--turn), a time table (--schedule FILE: rows t,v,w), a heading to hold "
         "(--heading DEG) or waypoints to visit (--square SIDE, --waypoints FILE), "
-        "the last two with a proportional heading controller. From standing, "
+        "the last two with a proportional heading controller; fixed and table "
+        "yaw rates are held by a heading loop and speeds by a speed loop unless "
+        "--open-loop. From standing, "
         "or --starts N perturbed starts. Writes steer.json, steer.png and "
         "steer.mp4 in --out (default RUN_DIR/steer) "
         "(cpgevo/analysis/steer_run.py).",
@@ -929,6 +931,12 @@ def _add_steer(sub):
         help="heading controller: rad/s of yaw rate per rad of error (1)",
     )
     p.add_argument(
+        "--open-loop",
+        action="store_true",
+        help="send --speed/--turn or the table as they are: no heading loop "
+        "holding the yaw rate, no speed loop on the CoM's speed",
+    )
+    p.add_argument(
         "--starts",
         type=int,
         default=0,
@@ -953,7 +961,13 @@ def _cmd_steer(args):
 
     from cpgevo.analysis import steer_run
 
-    common = {"speed": args.speed, "gain": args.gain}
+    loops = not args.open_loop
+    common = {
+        "speed": args.speed,
+        "gain": args.gain,
+        "track_turn": loops,
+        "track_speed": loops,
+    }
     if args.schedule:
         plan = steer_run.Plan(
             "table", table=steer_run.read_table(args.schedule), **common

@@ -14,7 +14,10 @@ after 2 s of settling (cpgevo.analysis.steer_run).
 
 Writes steer_eval.json and steer_eval.md in --out (default RUN_DIR). With
 --fixed, RUN is any 3-D run and its gait walks with every command gain at 0
-(the fixed gait: one speed, one direction), for comparison.
+(the fixed gait: one speed, one direction), for comparison. The commands
+go through ``cpgevo steer``'s loops (the heading loop for the yaw rate, the
+speed loop on the CoM's speed: ``cpgevo.body.steer.track_rate``,
+``SpeedTracker``) unless --open-loop (both off) or --no-speed-loop.
 """
 
 from __future__ import annotations
@@ -76,25 +79,41 @@ def main(argv=None) -> int:
         help="RUN's gait with its command gains at 0 (any 3-D run): "
         "the fixed gait, for comparison",
     )
+    p.add_argument(
+        "--open-loop",
+        action="store_true",
+        help="send the commands as they are (no heading or speed loop)",
+    )
+    p.add_argument(
+        "--no-speed-loop",
+        action="store_true",
+        help="the heading loop only: send the speed commands as they are",
+    )
     a = p.parse_args(argv)
+    track = {
+        "track_turn": not a.open_loop,
+        "track_speed": not (a.open_loop or a.no_speed_loop),
+    }
     t0 = time.perf_counter()
     gait = steer_run.load(a.run, fixed=a.fixed)
     out = Path(a.out or a.run)
     out.mkdir(parents=True, exist_ok=True)
     rows = []
     for v in SPEEDS:
-        plan = steer_run.Plan("fixed", speed=v, turn=0.0)
+        plan = steer_run.Plan("fixed", speed=v, turn=0.0, **track)
         steer_run.check_plan(plan, gait)
         m = _group(gait, plan, a.seconds, a.starts, a.seed)
         rows.append(_row("speed", [v, 0.0], m, "speed", SPEED_TOL))
         print(rows[-1], file=sys.stderr, flush=True)
     for w in TURNS:
-        plan = steer_run.Plan("fixed", speed=0.1, turn=w)
+        plan = steer_run.Plan("fixed", speed=0.1, turn=w, **track)
         steer_run.check_plan(plan, gait)
         m = _group(gait, plan, a.seconds, a.starts, a.seed)
         rows.append(_row("turn", [0.1, w], m, "turn", TURN_TOL))
         print(rows[-1], file=sys.stderr, flush=True)
-    plan = steer_run.Plan("waypoints", speed=0.1, waypoints=steer_run.square(1.0))
+    plan = steer_run.Plan(
+        "waypoints", speed=0.1, waypoints=steer_run.square(1.0), **track
+    )
     trace = steer_run.walk(
         gait, plan, a.square_seconds, a.square_starts, 0.02, a.seed, keep_qpos=False
     )
@@ -111,6 +130,7 @@ def main(argv=None) -> int:
         "seconds": a.seconds,
         "starts": a.starts,
         "seed": a.seed,
+        "loops": track,
         "rows": rows,
         "square": square,
         "wall_s": time.perf_counter() - t0,

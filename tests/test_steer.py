@@ -258,6 +258,94 @@ def test_the_heading_controller_turns_toward_its_target(gait3d):
     assert 20 < final < 40
 
 
+def test_the_heading_loop_leads_lags_and_does_not_wind_up():
+    """``steer.track_rate``: on the reference it sends the command; a heading
+    behind it (or drifted right at w = 0) turns more left; capped, the
+    reference waits; it never runs more than TRACK_LIMIT ahead."""
+    dt = steer.DT
+    sent, ref = steer.track_rate([0.2], [1.0], [1.0], 1.0, 0.3)
+    assert ref[0] == pytest.approx(1.0 + 0.2 * dt)
+    assert sent[0] == pytest.approx(0.2 + 0.2 * dt)
+    sent, ref = steer.track_rate([0.2], [1.05], [1.0], 1.0, 0.3)
+    assert sent[0] == pytest.approx(0.2 + 0.05 + 0.2 * dt)
+    sent, _ = steer.track_rate([0.0], [0.0], [-0.05], 2.0, 0.3)  # drifted right
+    assert sent[0] == pytest.approx(0.1)
+    sent, _ = steer.track_rate([-0.2], [-1.05], [-1.0], 1.0, 0.3)
+    assert sent[0] == pytest.approx(-0.2 - 0.05 - 0.2 * dt)
+    # Capped and behind: the reference does not advance (no wind-up).
+    sent, ref = steer.track_rate([0.3], [0.2], [0.0], 1.0, 0.3)
+    assert sent[0] == pytest.approx(0.3) and ref[0] == pytest.approx(0.2)
+    sent, ref = steer.track_rate([-0.3], [-0.2], [0.0], 1.0, 0.3)
+    assert sent[0] == pytest.approx(-0.3) and ref[0] == pytest.approx(-0.2)
+    # Pushed round by 1 rad: the reference is dragged to TRACK_LIMIT behind.
+    _, ref = steer.track_rate([0.0], [0.0], [1.0], 1.0, 0.3)
+    assert ref[0] == pytest.approx(1.0 - steer.TRACK_LIMIT)
+
+
+def _obs_along(v, heading, n):
+    """``obs[n, 15]`` of a CoM moving at ``v`` m/s along ``heading`` rad,
+    the measured heading wobbling by 1 mrad and wrapped to (-pi, pi] (at pi
+    it jumps between the two ends every cycle)."""
+    obs = np.zeros((n, walk3d.N_OBS))
+    t = np.arange(n) * steer.DT
+    obs[:, 5], obs[:, 6] = v * t * np.cos(heading), v * t * np.sin(heading)
+    wobble = heading + 1e-3 * (-1.0) ** np.arange(n)
+    obs[:, walk3d.YAW] = (wobble + np.pi) % (2 * np.pi) - np.pi
+    return obs
+
+
+@pytest.mark.parametrize("heading", [0.0, 2.0, np.pi])
+def test_the_speed_loop_measures_along_the_heading_and_does_not_wind_up(heading):
+    """``steer.SpeedTracker``: at the commanded speed it sends the command;
+    slower, more (capped at the range's top, its integral bounded there);
+    along any heading, the wrapped one at pi included."""
+    tr = steer.SpeedTracker((0.05, 0.2), 1)
+    obs = _obs_along(0.1, heading, 300)
+    sent = [tr.step([0.1], o[None])[0] for o in obs]
+    assert np.allclose(sent, 0.1, atol=1e-6)
+    tr = steer.SpeedTracker((0.05, 0.2), 1)
+    obs = _obs_along(0.05, heading, 1000)
+    sent = np.array([tr.step([0.1], o[None])[0] for o in obs])
+    assert sent[150] > 0.1 and sent.max() == pytest.approx(0.2)
+    assert tr._integ[0] <= (0.2 - 0.1) / tr.ki + 0.05 * steer.DT + 1e-12
+    fast = steer.SpeedTracker((0.05, 0.2), 1)
+    assert [fast.step([0.1], o[None])[0] for o in _obs_along(0.15, heading, 200)][
+        -1
+    ] < 0.1
+
+
+def test_the_loops_track_in_c(gait3d):
+    """MuJoCo C, 10 s from standing, a weak hip-yaw gain: the heading loop
+    takes the yaw rate from a third of a 0.1 rad/s command to within 0.02 of
+    it; the speed loop sends more when the walk is slower than commanded
+    and less when faster (this gait's speed hardly follows its pace, so the
+    loop ends at the range's caps)."""
+    from cpgevo.analysis import steer_run
+
+    ph = PhysicsConfig(kind="3d", commands=True)
+    K = np.array([0, 3, 0, 1.5], np.float32)
+    g = steer_run.Gait(gait3d, K, None, fterms.default_config(), ph, "default")
+
+    def walk(v, w, loops):
+        plan = steer_run.Plan(
+            "fixed", speed=v, turn=w, track_turn=loops, track_speed=loops
+        )
+        tr = steer_run.walk(g, plan, 10.0, keep_qpos=False)
+        assert tr["fell_s"] == [None]
+        o = tr["obs"][0].astype(np.float64)
+        return steer.measure(o, (400, 999)), tr["sent"][0]
+
+    (_, open_rate), sent = walk(0.1, 0.1, False)
+    assert np.all(sent == np.float32([0.1, 0.1]))
+    (_, rate), sent = walk(0.1, 0.1, True)
+    assert abs(rate - 0.1) < 0.02 < 0.05 < abs(open_rate - 0.1)
+    assert sent[:, 1].max() > 0.2  # the loop turned harder than commanded
+    (v, _), sent = walk(0.13, 0.0, True)
+    assert v < 0.13 and sent[-1, 0] == pytest.approx(0.2)
+    (v, _), sent = walk(0.07, 0.0, True)
+    assert v > 0.07 and sent[-1, 0] == pytest.approx(0.05)
+
+
 # -- runs and the command -------------------------------------------------------------
 
 
@@ -360,3 +448,33 @@ def test_steer_eval_tiny(steer_run_dir, tmp_path):
     assert len(rec["rows"]) == len(steer_eval.SPEEDS) + len(steer_eval.TURNS)
     assert rec["square"]["robots"] == 1
     assert (out / "steer_eval.md").read_text().startswith("| test |")
+
+
+def test_steer_gains_tiny(steer_run_dir, tmp_path, capsys):
+    """experiments/steer_gains.py on the tiny run: every pair is walked, the
+    tuned folder is a run ``cpgevo steer`` reads with the chosen gains, the
+    source untouched; bad input is one line, exit 2, nothing written."""
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).parents[1] / "experiments"))
+    import steer_gains
+
+    from cpgevo.analysis import steer_run
+
+    src = (steer_run_dir / "best.json").read_text()
+    out = tmp_path / "tuned"
+    args = [str(steer_run_dir), "--starts", "1", "--seconds", "1",
+            "--stride", "0,1", "--rate", "2", "--out", str(out)]  # fmt: skip
+    assert steer_gains.main(args) == 0
+    rec = json.loads((out / "steer_gains.json").read_text())
+    assert [r["K"][:2] for r in rec["rows"]] == [[0.0, 2.0], [1.0, 2.0]]
+    assert rec["chosen"] == [0.0, 2.0, *rec["rows"][0]["K"][2:]]  # a tie: smaller
+    gait = steer_run.load(out)
+    assert np.allclose(gait.K, rec["chosen"])
+    assert (steer_run_dir / "best.json").read_text() == src
+    bad = tmp_path / "bad"
+    assert steer_gains.main([str(steer_run_dir), "--out", str(bad), "--rate", "9"]) == 2
+    assert steer_gains.main([str(steer_run_dir), "--out", str(out)]) == 2  # not empty
+    assert not bad.exists()
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 2 and "--rate values must be in [0, 5]" in err[0]

@@ -14,6 +14,17 @@ walks in MuJoCo C (float64) with commands chosen each control cycle by a
   ahead, y to the left) in order at a speed, each reached within ``reach``
   m, steering toward the next with the same controller.
 
+Between the plan and the gait, two loops (on unless ``track_turn`` /
+``track_speed`` are off; ``cpgevo steer --open-loop``): the fixed and table
+plans' yaw rates are held by a heading loop (``steer.track_rate``: the
+reference heading the command integrates to, ``gain`` rad/s per rad), and
+every plan's speed by a PI loop on the CoM's speed along the heading over
+the last second (``steer.SpeedTracker``), both sending commands inside the
+run's evolved ranges. The speed loop reads the CoM's true position, as the
+waypoint follower does: a robot would need an estimate of it (odometry).
+The trace keeps the plan's commands (``cmd``, what is measured against)
+and what the loops sent to the gait (``sent``).
+
 From standing (one robot), or from ``starts`` perturbed starts (``noise``
 rad on every joint, the check's own stream from ``seed``) walked together.
 Measured per robot: the speed along the heading and the yaw rate over
@@ -61,6 +72,8 @@ class Plan:
     waypoints: tuple[tuple[float, float], ...] = ()
     gain: float = GAIN
     reach: float = REACH
+    track_turn: bool = True
+    track_speed: bool = True
 
     def __post_init__(self):
         if self.kind not in PLANS:
@@ -217,8 +230,9 @@ def walk(
     seed: int = 1,
     keep_qpos: bool = True,
 ) -> dict:
-    """Walk the plan: the traces ``obs[B, T, 15]``, ``cmd[B, T, 2]``, robot
-    0's ``qpos[T, nq]``, and ``fell_s[B]`` (None: stayed up)."""
+    """Walk the plan: the traces ``obs[B, T, 15]``, ``cmd[B, T, 2]`` (the
+    plan's), ``sent[B, T, 2]`` (what the loops sent to the gait), robot 0's
+    ``qpos[T, nq]``, and ``fell_s[B]`` (None: stayed up)."""
     cfg = fitness3d.env_config(gait.fconfig)
     r = walk3d.env(cfg).robot
     if starts:
@@ -231,6 +245,14 @@ def walk(
     w_max = max(abs(x) for x in gait.physics.turn_range)
     obs = np.zeros((b, t_n, walk3d.N_OBS), np.float32)
     cmds = np.zeros((b, t_n, 2), np.float32)
+    sent = np.zeros((b, t_n, 2), np.float32)
+    rate_plan = plan.kind in ("fixed", "table")
+    ref = yaw_u = None  # the reference and measured headings, unwrapped
+    speed = (
+        steer.SpeedTracker(tuple(gait.physics.speed_range), b)
+        if plan.track_speed
+        else None
+    )
     qpos = np.zeros((t_n, r.mj_model.nq)) if keep_qpos else None
     fell = np.full(b, -1)
     idx = np.zeros(b, int)  # the waypoint each robot heads for
@@ -263,13 +285,23 @@ def walk(
                     cmd[i, 1] = steer.heading_command(target, yaw[i], plan.gain, w_max)
                     if plan.kind == "waypoints" and idx[i] >= len(pts):
                         cmd[i] = (steer.command.V_REF, 0.0)  # done: walk on straight
-        o = s.step(cmd)
+        out = cmd.copy()
+        if rate_plan and plan.track_turn and last is not None:
+            out[:, 1], ref = steer.track_rate(cmd[:, 1], ref, yaw_u, plan.gain, w_max)
+        if speed is not None:
+            out[:, 0] = speed.step(cmd[:, 0], last) if last is not None else cmd[:, 0]
+        o = s.step(out)
+        y = o[:, walk3d.YAW].astype(np.float64)
+        if yaw_u is None:
+            yaw_u = ref = y
+        else:
+            yaw_u = yaw_u + (y - yaw_u + np.pi) % (2 * np.pi) - np.pi
         if origin is None:
             origin, heading0 = (
                 o[:, 5:7].astype(np.float64),
                 o[:, walk3d.YAW].astype(np.float64),
             )
-        obs[:, k], cmds[:, k], last = o, cmd, o
+        obs[:, k], cmds[:, k], sent[:, k], last = o, cmd, out, o
         if keep_qpos:
             qpos[k] = s.qpos[0]
         down = s.fallen(o) & (fell < 0)
@@ -277,6 +309,7 @@ def walk(
     return {
         "obs": obs,
         "cmd": cmds,
+        "sent": sent,
         "qpos": qpos,
         "fell_s": [None if f < 0 else (f + 1) * DT for f in fell],
         "origin": origin,
@@ -460,11 +493,12 @@ def _figure(rec: dict, trace: dict, path: Path) -> Path:
     """steer.png of robot 0 (``cpgevo.plots.steer``), up to its fall."""
     from cpgevo.plots import steer as plots
 
-    obs, cmd = trace["obs"][0], trace["cmd"][0]
+    obs, cmd, sent = trace["obs"][0], trace["cmd"][0], trace["sent"][0]
     fell = trace["fell_s"][0]
     if fell is not None:
         n = max(int(round(fell / DT)), 2)
-        obs, cmd = obs[:n], cmd[:n]
+        obs, cmd, sent = obs[:n], cmd[:n], sent[:n]
+    loops = rec["plan"]["track_turn"] or rec["plan"]["track_speed"]
     t = (np.arange(len(obs)) + 1) * DT
     tm, v, w = sliding(obs, int(round(SMOOTH_S / DT)))
     title = f"cpgevo steer: {rec['plan']['kind']} ({rec['robot']}, MuJoCo C), robot 0"
@@ -481,6 +515,7 @@ def _figure(rec: dict, trace: dict, path: Path) -> Path:
         title,
         path,
         window_s=SMOOTH_S,
+        sent=sent if loops else None,
     )
 
 

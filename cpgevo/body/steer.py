@@ -283,6 +283,85 @@ def heading_command(target: float, heading: float, gain: float, w_max: float) ->
     return float(np.clip(gain * err, -w_max, w_max))
 
 
+# Yaw-rate tracking (``cpgevo steer``'s fixed and table plans): the heading
+# reference runs at most this far (rad) from the measured heading, so a robot
+# held back (a push, a stumble) does not wind up a turn it must then catch up.
+TRACK_LIMIT = 0.5
+
+
+def track_rate(w, ref, heading, gain: float, w_max: float, limit: float = TRACK_LIMIT):
+    """Yaw-rate tracking through the heading, one cycle, for ``B`` robots:
+    the reference heading ``ref[B]`` (rad, unwrapped) advances by the
+    commanded rate ``w[B]`` times the cycle and is held within ``limit`` of
+    the measured ``heading[B]`` (unwrapped, ``walk3d.OBS``'s ``yaw``); the
+    yaw rate sent to the gait is the command plus ``gain`` per rad of the
+    reference's lead, capped at ``w_max``. Where the cap holds the sent rate
+    and the reference's advance would push it further, the reference stays
+    (no wind-up: a robot that cannot turn faster, as one still starting to
+    walk, is not asked to catch up later). Returns ``(sent[B], ref[B])``.
+
+    Feedforward plus a proportional heading loop: in a steady turn the
+    window's mean rate is the command's whatever the gait's own rate per
+    command (the heading follows the reference, the lag between them
+    constant), and at ``w = 0`` the heading holds instead of drifting with
+    the gait's own yaw."""
+    w, heading = np.asarray(w, np.float64), np.asarray(heading, np.float64)
+    ref = np.asarray(ref, np.float64)
+    ahead = ref + w * DT
+    raw = w + gain * (ahead - heading)
+    wind = ((raw > w_max) & (w > 0)) | ((raw < -w_max) & (w < 0))
+    ref = heading + np.clip(np.where(wind, ref, ahead) - heading, -limit, limit)
+    return np.clip(w + gain * (ref - heading), -w_max, w_max), ref
+
+
+SPEED_WINDOW_S = 1.0  # s: the speed estimate's sliding window (about a stride)
+SPEED_KP, SPEED_KI = 0.5, 0.5  # m/s per m/s of error, and per m/s*s
+
+
+@dataclasses.dataclass
+class SpeedTracker:
+    """Speed tracking for ``B`` robots: a PI loop on the speed along the
+    heading over the last ``SPEED_WINDOW_S`` (the CoM's path, as
+    :func:`measure`), the sent command capped at ``v_range`` and the
+    integral held while it is (no wind-up). :meth:`step` takes the
+    commands ``v[B]`` and the cycle's ``obs[B, 15]``."""
+
+    v_range: tuple[float, float]
+    n: int
+    kp: float = SPEED_KP
+    ki: float = SPEED_KI
+
+    def __post_init__(self):
+        self._width = int(round(SPEED_WINDOW_S / DT))
+        self._d = np.zeros((self._width, self.n))
+        self._k = 0
+        self._last = None
+        self._integ = np.zeros(self.n)
+
+    def step(self, v, obs) -> np.ndarray:
+        v = np.asarray(v, np.float64)
+        if self._last is not None:
+            h = 0.5 * (obs[:, walk3d.YAW] + self._last[:, walk3d.YAW])
+            h = h + np.where(  # the shorter way between two wrapped headings
+                np.abs(obs[:, walk3d.YAW] - self._last[:, walk3d.YAW]) > np.pi, np.pi, 0
+            )
+            d = obs[:, 5:7].astype(np.float64) - self._last[:, 5:7]
+            self._d[self._k % self._width] = d[:, 0] * np.cos(h) + d[:, 1] * np.sin(h)
+            self._k += 1
+        self._last = np.asarray(obs, np.float64)
+        n = min(self._k, self._width)
+        if n == 0:
+            return v
+        err = v - self._d.sum(0) / (n * DT)
+        integ = self._integ + err * DT
+        raw = v + self.kp * err + self.ki * integ
+        lo, hi = self.v_range
+        # Integrate unless the command is capped and the error pushes further.
+        wind = ((raw > hi) & (err > 0)) | ((raw < lo) & (err < 0))
+        self._integ = np.where(wind, self._integ, integ)
+        return np.clip(v + self.kp * err + self.ki * self._integ, lo, hi)
+
+
 def check_commands(v, w, physics: PhysicsConfig | None) -> None:
     """Commands finite and, for a steering run, inside its evolved ranges."""
     if physics is None or not physics.commands:

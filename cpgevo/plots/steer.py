@@ -26,6 +26,7 @@ def plot_steer(
     title,
     path,
     window_s: float = 1.0,
+    sent=None,
 ) -> Path:
     """``steer.png``.
 
@@ -37,6 +38,7 @@ def plot_steer(
         (rad/s) over a ``window_s`` sliding window, at its centre.
       fell_s: the first fall (s) or None.
       title, path: the figure's title and PNG path.
+      sent: ``[T, 2]`` what the steering loops sent to the gait, or None.
     """
     fig = plt.figure(figsize=(11, 4.2))
     ax0 = fig.add_subplot(1, 3, 1)
@@ -56,6 +58,8 @@ def plot_steer(
     for k, name in enumerate(("forward speed (m/s)", "yaw rate (rad/s)")):
         ax = fig.add_subplot(1, 3, 2 + k)
         ax.plot(t, np.asarray(cmd)[:, k], "k", lw=1.0, label="commanded")
+        if sent is not None:
+            ax.plot(t, np.asarray(sent)[:, k], color="0.6", lw=0.6, label="sent")
         meas = speed if k == 0 else turn
         if len(t_meas):
             ax.plot(t_meas, meas, lw=1.0, label=f"measured ({window_s:g} s window)")

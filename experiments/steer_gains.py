@@ -1,0 +1,167 @@
+"""Tune a steering run's two speed gains by a grid, on training starts
+(beyond the paper; docs/results.md, "Steering").
+
+The evolution of ``experiments/steer.toml`` did not move the four command
+gains from their prior (docs/results.md: the fitness's noise is larger than
+what the gains change). This walks the run's gait in MuJoCo C (float64)
+with ``cpgevo steer``'s loops on (the heading loop and the speed loop,
+``cpgevo.analysis.steer_run``) at every pair of ``stride_per_speed`` x
+``rate_per_speed`` on the grid, the turn gains kept, at the speed commands
+of ``steer_eval.py`` (0.05-0.20 m/s, no turn), from ``--starts`` perturbed
+starts of the check's stream at ``--seed`` (7 by default: not
+``steer_eval.py``'s 1, so the evaluation's starts stay unseen), and keeps
+the pair with the most 5 s windows within +-0.03 m/s among those that keep
+at least 28 of 32 (the target's share) of the robots up at every command;
+ties go to fewer falls, then to the smaller gains.
+
+    python experiments/steer_gains.py runs/steer_0 --out runs/steer_0_tuned
+    python experiments/steer_eval.py runs/steer_0_tuned
+
+Writes ``steer_gains.json`` (every pair's counts) and, in --out, a run
+folder ``cpgevo steer`` and ``steer_eval.py`` read: the run's config.json
+and its best.json with the chosen gains (``tuned`` says from where and
+how; the evolution's snapshots dropped). Nothing is written when no pair
+keeps enough robots up.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import itertools
+import json
+import shutil
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import steer_eval
+
+from cpgevo.analysis import steer_run
+from cpgevo.cpg import command
+from cpgevo.errors import ConfigError, CpgevoError
+from cpgevo.evolve import runfolder
+
+STRIDE = (0.0, 0.5, 1.0, 1.5, 2.0)
+RATE = (2.0, 3.0, 4.0)
+UP_SHARE = 28 / 32  # the speed target's robots up, as a share
+
+
+def _floats(text: str) -> tuple[float, ...]:
+    try:
+        return tuple(float(x) for x in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected numbers a,b,c: {text!r}") from None
+
+
+def score(gait, K, starts: int, seed: int, seconds: float) -> dict:
+    """One pair's counts over the speed commands (loops on)."""
+    g = dataclasses.replace(gait, K=np.asarray(K, np.float32))
+    within = windows = 0
+    up = []
+    for v in steer_eval.SPEEDS:
+        plan = steer_run.Plan("fixed", speed=v, turn=0.0)
+        m = steer_run.measure(
+            steer_run.walk(g, plan, seconds, starts, 0.02, seed, keep_qpos=False),
+            seconds,
+        )
+        wins = [w for r in m["robots"] for w in r["windows"]]
+        windows += len(wins)
+        within += sum(
+            abs(w["speed"] - w["speed_cmd"]) <= steer_eval.SPEED_TOL for w in wins
+        )
+        up.append(m["summary"]["stay_up"])
+    return {
+        "K": [float(x) for x in K],
+        "within": within,
+        "windows": windows,
+        "stay_up": up,
+        "robots": starts,
+    }
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("run", help="a finished steering run folder")
+    p.add_argument("--out", required=True, help="the tuned run folder to write")
+    p.add_argument("--starts", type=int, default=16)
+    p.add_argument("--seed", type=int, default=7)
+    p.add_argument("--seconds", type=float, default=20.0)
+    p.add_argument(
+        "--stride", type=_floats, default=STRIDE, help="stride_per_speed values, a,b,c"
+    )
+    p.add_argument(
+        "--rate", type=_floats, default=RATE, help="rate_per_speed values, a,b,c"
+    )
+    a = p.parse_args(argv)
+    try:
+        return _run(a)
+    except CpgevoError as err:
+        print(f"steer_gains: {err}", file=sys.stderr)
+        return 2
+
+
+def _run(a) -> int:
+    t0 = time.perf_counter()
+    out = Path(a.out)
+    if out.resolve() == Path(a.run).resolve():
+        raise ConfigError("--out must be a new folder, not the run itself")
+    if out.exists() and any(out.iterdir()):
+        raise ConfigError(f"--out {out} exists and is not empty")
+    if a.starts < 1:
+        raise ConfigError("--starts must be >= 1")
+    low, high = command.GENE_MIN, command.GENE_MAX
+    for name, vals, i in (("--stride", a.stride, 0), ("--rate", a.rate, 1)):
+        if not all(np.isfinite(x) and low[i] <= x <= high[i] for x in vals):
+            raise ConfigError(f"{name} values must be in [{low[i]:g}, {high[i]:g}]")
+    gait = steer_run.load(a.run)
+    rows = []
+    for k0, k1 in itertools.product(a.stride, a.rate):
+        K = [k0, k1, float(gait.K[2]), float(gait.K[3])]
+        rows.append(score(gait, K, a.starts, a.seed, a.seconds))
+        r = rows[-1]
+        print(
+            f"stride {k0:g} rate {k1:g}: {r['within']}/{r['windows']} windows "
+            f"within, up {r['stay_up']} of {a.starts}",
+            flush=True,
+        )
+    ok = [r for r in rows if min(r["stay_up"]) >= UP_SHARE * a.starts]
+    rec = {
+        "run": str(a.run),
+        "starts": a.starts,
+        "seed": a.seed,
+        "seconds": a.seconds,
+        "rows": rows,
+    }
+    if not ok:
+        print("steer_gains: no pair keeps enough robots up; nothing written")
+        return 1
+    best = max(ok, key=lambda r: (r["within"], sum(r["stay_up"]), [-x for x in r["K"]]))
+    rec["chosen"] = best["K"]
+    out.mkdir(parents=True, exist_ok=True)
+    shutil.copy2(Path(a.run) / runfolder.CONFIG_FILE, out / runfolder.CONFIG_FILE)
+    data = json.loads(runfolder.best_file(a.run).read_text())
+    data["genes"][-command.N_GENES :] = best["K"]
+    data["commands"].update(zip(command.GENE_NAMES, best["K"], strict=True))
+    data.pop("snapshots", None)
+    data["tuned"] = {
+        "from": str(a.run),
+        "by": "experiments/steer_gains.py",
+        "starts": a.starts,
+        "seed": a.seed,
+        "grid": {"stride_per_speed": a.stride, "rate_per_speed": a.rate},
+    }
+    (out / runfolder.BEST_FILE).write_text(json.dumps(data, indent=1) + "\n")
+    rec["wall_s"] = time.perf_counter() - t0
+    (out / "steer_gains.json").write_text(json.dumps(rec, indent=1) + "\n")
+    print(
+        f"steer_gains: chose stride {best['K'][0]:g}, rate {best['K'][1]:g} "
+        f"({best['within']}/{best['windows']} windows within, up "
+        f"{best['stay_up']} of {a.starts}); {out} ({rec['wall_s']:.0f} s)"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
