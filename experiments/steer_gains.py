@@ -1,18 +1,21 @@
 """Tune a steering run's two speed gains by a grid, on training starts
 (beyond the paper; docs/results.md, "Steering").
 
-The evolution of ``experiments/steer.toml`` did not move the four command
-gains from their prior (docs/results.md: the fitness's noise is larger than
-what the gains change). This walks the run's gait in MuJoCo C (float64)
+The evolution of ``experiments/steer.toml`` tunes the four command gains
+for the commands sent as they are; from planar seed 0 it did not move them
+from their prior (docs/results.md: the fitness's noise is larger than what
+the gains change). This walks the run's gait in MuJoCo C (float64)
 with ``cpgevo steer``'s loops on (the heading loop and the speed loop,
 ``cpgevo.analysis.steer_run``) at every pair of ``stride_per_speed`` x
-``rate_per_speed`` on the grid, the turn gains kept, at the speed commands
-of ``steer_eval.py`` (0.05-0.20 m/s, no turn), from ``--starts`` perturbed
+``rate_per_speed`` on the grid, the turn gains kept, at the commands of
+``steer_eval.py`` (0.05-0.20 m/s with no turn, -0.3..0.3 rad/s at 0.1
+m/s: the speed loop runs in the turns too), from ``--starts`` perturbed
 starts of the check's stream at ``--seed`` (7 by default: not
 ``steer_eval.py``'s 1, so the evaluation's starts stay unseen), and keeps
-the pair with the most 5 s windows within +-0.03 m/s among those that keep
-at least 28 of 32 (the target's share) of the robots up at every command;
-ties go to fewer falls, then to the smaller gains.
+the pair with the most 5 s windows in tolerance (speed rows +-0.03 m/s,
+turn rows +-0.1 rad/s) among those that keep at least 28 of 32 (the
+target's share) of the robots up at every command; ties go to fewer falls,
+then to the smaller gains.
 
     python experiments/steer_gains.py runs/steer_0 --out runs/steer_0_tuned
     python experiments/steer_eval.py runs/steer_0_tuned
@@ -56,21 +59,24 @@ def _floats(text: str) -> tuple[float, ...]:
 
 
 def score(gait, K, starts: int, seed: int, seconds: float) -> dict:
-    """One pair's counts over the speed commands (loops on)."""
+    """One pair's counts over ``steer_eval.py``'s commands (loops on): the
+    speed rows' windows within +-0.03 m/s, the turn rows' within +-0.1
+    rad/s, and the robots up at each command."""
     g = dataclasses.replace(gait, K=np.asarray(K, np.float32))
-    within = windows = 0
+    rows = [(v, 0.0, "speed", steer_eval.SPEED_TOL) for v in steer_eval.SPEEDS]
+    rows += [(0.1, w, "turn", steer_eval.TURN_TOL) for w in steer_eval.TURNS]
+    within = {"speed": 0, "turn": 0}
+    windows = {"speed": 0, "turn": 0}
     up = []
-    for v in steer_eval.SPEEDS:
-        plan = steer_run.Plan("fixed", speed=v, turn=0.0)
+    for v, w, key, tol in rows:
+        plan = steer_run.Plan("fixed", speed=v, turn=w)
         m = steer_run.measure(
             steer_run.walk(g, plan, seconds, starts, 0.02, seed, keep_qpos=False),
             seconds,
         )
-        wins = [w for r in m["robots"] for w in r["windows"]]
-        windows += len(wins)
-        within += sum(
-            abs(w["speed"] - w["speed_cmd"]) <= steer_eval.SPEED_TOL for w in wins
-        )
+        wins = [x for r in m["robots"] for x in r["windows"]]
+        windows[key] += len(wins)
+        within[key] += sum(abs(x[key] - x[key + "_cmd"]) <= tol for x in wins)
         up.append(m["summary"]["stay_up"])
     return {
         "K": [float(x) for x in K],
@@ -79,6 +85,18 @@ def score(gait, K, starts: int, seed: int, seconds: float) -> dict:
         "stay_up": up,
         "robots": starts,
     }
+
+
+def _total(r: dict) -> int:
+    return r["within"]["speed"] + r["within"]["turn"]
+
+
+def _describe(r: dict) -> str:
+    w, n = r["within"], r["windows"]
+    return (
+        f"speed windows {w['speed']}/{n['speed']}, turn windows "
+        f"{w['turn']}/{n['turn']} in tolerance"
+    )
 
 
 def main(argv=None) -> int:
@@ -122,8 +140,8 @@ def _run(a) -> int:
         rows.append(score(gait, K, a.starts, a.seed, a.seconds))
         r = rows[-1]
         print(
-            f"stride {k0:g} rate {k1:g}: {r['within']}/{r['windows']} windows "
-            f"within, up {r['stay_up']} of {a.starts}",
+            f"stride {k0:g} rate {k1:g}: {_describe(r)}, up {r['stay_up']} of "
+            f"{a.starts}",
             flush=True,
         )
     ok = [r for r in rows if min(r["stay_up"]) >= UP_SHARE * a.starts]
@@ -137,7 +155,7 @@ def _run(a) -> int:
     if not ok:
         print("steer_gains: no pair keeps enough robots up; nothing written")
         return 1
-    best = max(ok, key=lambda r: (r["within"], sum(r["stay_up"]), [-x for x in r["K"]]))
+    best = max(ok, key=lambda r: (_total(r), sum(r["stay_up"]), [-x for x in r["K"]]))
     rec["chosen"] = best["K"]
     out.mkdir(parents=True, exist_ok=True)
     shutil.copy2(Path(a.run) / runfolder.CONFIG_FILE, out / runfolder.CONFIG_FILE)
@@ -157,8 +175,7 @@ def _run(a) -> int:
     (out / "steer_gains.json").write_text(json.dumps(rec, indent=1) + "\n")
     print(
         f"steer_gains: chose stride {best['K'][0]:g}, rate {best['K'][1]:g} "
-        f"({best['within']}/{best['windows']} windows within, up "
-        f"{best['stay_up']} of {a.starts}); {out} ({rec['wall_s']:.0f} s)"
+        f"({_describe(best)}); {out} ({rec['wall_s']:.0f} s)"
     )
     return 0
 
