@@ -423,22 +423,33 @@ def test_full_disk_mid_run_leaves_folder_resumable(
 
 
 @pytest.mark.slow
-def test_real_write_failure_is_one_line_and_resumable(reference, tmp_path):
+def test_real_write_failure_is_one_line_and_resumable(tmp_path):
     # A real I/O error through orbax and tensorstore, not a monkeypatch: the
     # kernel refuses to grow any file past LIMIT bytes (RLIMIT_FSIZE, EFBIG), as a
     # full disk refuses with ENOSPC. tensorstore raises it as a ValueError
     # "[os_error_code='27']", which once escaped as a traceback, and orbax's
     # threads printed "Event loop is closed" tracebacks around the error.
     cfg = tmp_path / "quiet.toml"  # metrics stay small: only orbax hits the limit
-    cfg.write_text(TINY_TOML.replace("log_every = 4", f"log_every = {TOTAL}"))
+    # 64 genomes, not 6: the genes alone are 13.6 kB, so every orbax layout
+    # holds a data file over LIMIT. With 6 (1.3 kB of genes) orbax wrote one
+    # data file of 2,332 bytes at one checkpoint and two of 1,296 and 1,568 at
+    # the next of the same run (measured), and a CI run on a loaded machine got
+    # every checkpoint through and failed on best.json instead.
+    cfg.write_text(
+        TINY_TOML.replace("log_every = 4", f"log_every = {TOTAL}").replace(
+            "population = 6", "population = 64"
+        )
+    )
+    reference = tmp_path / "ref"
+    done = cpgevo("evolve", "--config", cfg, "--out", reference, "--no-progress")
+    assert done.returncode == 0, done.stderr
     # The compile cache is read but never written under the limit (an entry
     # cut at LIMIT would poison it): nothing is big enough to be stored.
     # LIMIT lets config.json (1894 bytes with the [physics] section, its
     # feedback, disturbance, redraw and command keys, the robot's physics
     # options, evolution.speculative* and the strategy keys) through and stops
-    # the first checkpoint (orbax's largest data file is over 2000 bytes;
-    # measured), with room on both sides for a few more config keys.
-    limit = 2000
+    # the first checkpoint, with room on both sides for more config keys.
+    limit = 4096
     cache = Path(
         os.environ.get("CPGEVO_JAX_CACHE", Path.home() / ".cache" / "cpgevo" / "jax")
     )
