@@ -180,12 +180,22 @@ def summary_table(results: dict) -> list[str]:
     if "result" in pop:
         r = pop["result"]
         for row in r["rows"]:
-            n = row["n"]
+            n, every = row["n"], row.get("every_core")
+            # The default: every core where the machine has more than one.
+            wall = every["wall_s"] if every else row["jax_wall_s"]
+            where = f"every core ({every['devices']} devices)" if every else "1 device"
             out.append(
-                f"| population evaluation, N = {n} | {n / row['jax_wall_s']:,.0f} "
+                f"| population evaluation, N = {n}, {where} | {n / wall:,.0f} "
                 f"genomes/s | numpy twin {n / row['twin_wall_s']:,.0f} genomes/s "
-                f"| {row['twin_wall_s'] / row['jax_wall_s']:.1f}x |"
+                f"| {row['twin_wall_s'] / wall:.1f}x |"
             )
+            if every:
+                out.append(
+                    f"| population evaluation, N = {n}, every core against 1 device "
+                    f"| {n / wall:,.0f} genomes/s | 1 device "
+                    f"{n / row['jax_wall_s']:,.0f} genomes/s "
+                    f"| {row['jax_wall_s'] / wall:.2f}x |"
+                )
     evo = results.get("evolution", {})
     if "markdown" in evo:
         rows = _evolution_rows(evo["markdown"])
@@ -226,6 +236,14 @@ def summary_table(results: dict) -> list[str]:
             f"| evaluation, N = {last['n']:,} | {last['rate']:,.0f} genome-steps/s "
             f"| compute roofline {roof:,.0f} | {last['rate'] / roof:.1%} |"
         )
+        default = r.get("default")
+        if default:
+            out.append(
+                f"| evaluation on every core ({default['devices']} devices, the "
+                f"default), N = {default['n']:,} | {default['rate']:,.0f} "
+                f"genome-steps/s | compute roofline {roof:,.0f} "
+                f"| {default['rate'] / roof:.1%} |"
+            )
         for d in dev[1:]:
             out.append(
                 f"| evaluation on {d['devices']} forced CPU devices, N = {d['n']:,} "

@@ -5,7 +5,9 @@ Measures, in one process, on the default ``FitnessConfig`` (T = 500 scored +
 (``genome.sample``):
 
 - the jitted JAX evaluation at N = 64, 512, 5000: compile time apart, then the
-  median of several runs;
+  median of several runs; on one device, and on every core as a run does by
+  default (``sharding.use_every_core``: one CPU device per core, the batch
+  split over them, ``sharding.evaluate_sharded``), with the results compared;
 - the vectorised numpy twin (``benchmarks/numpy_twin.py``, float32 like the
   JAX code) at the same N; it doubles as a check: fitness and terms must agree
   to 1e-4 with the JAX ones, except on rounding-sensitive genomes, which the
@@ -38,6 +40,7 @@ import numpy as np
 
 from benchmarks import numpy_twin
 from cpgevo.cpg import gait, genome, oscillator
+from cpgevo.evolve import sharding
 from cpgevo.planar import fitness, walker2d
 
 SIZES = (64, 512, 5000)
@@ -173,7 +176,13 @@ def profile(n: int, reps: int, config=None) -> dict:
 
 
 def run(quick: bool = False) -> dict:
-    """Run the benchmark; returns a JSON-able dict for ``markdown``."""
+    """Run the benchmark; returns a JSON-able dict for ``markdown``.
+
+    Call it before anything in the process starts JAX (as ``python -m
+    benchmarks`` does), so that the default devices are a run's: one per core.
+    """
+    sharding.use_every_core()
+    n_dev = len(sharding.resolve_devices(0))
     config = fitness.default_config()
     params, osc = fitness.default_params(), oscillator.default_params()
     steps = config.warmup_steps + config.n_steps
@@ -195,6 +204,9 @@ def run(quick: bool = False) -> dict:
         numpy_twin.evaluate_one(g, config, params, osc, dtype=np.float32)
     loop_np = (time.perf_counter() - t) / slice_n
 
+    def per_row(g):  # one function object: evaluate_sharded reuses its program
+        return fitness.evaluate(g, params, config, osc)
+
     rows = []
     for n in sizes:
         genes = genes_all[:n]
@@ -207,6 +219,31 @@ def run(quick: bool = False) -> dict:
         )
         res = fitness.evaluate_population(genes_j, config, params, osc)
         ref = (np.asarray(res.fitness), np.asarray(res.terms))
+        every = None
+        if n_dev > 1:
+            run_all = lambda genes_j=genes_j: sharding.evaluate_sharded(  # noqa: E731
+                per_row, genes_j, 0
+            )
+            all_compile, all_wall, all_cpu = _compile_and_time(run_all, jax_reps)
+            got = run_all()
+            # The same program on one device: evaluate_population passes the
+            # parameters as arguments, the closure bakes them in as constants,
+            # which XLA folds in another order (other last bits).
+            one = sharding.evaluate_sharded(per_row, genes_j, 1)
+            ref1 = (np.asarray(one.fitness), np.asarray(one.terms))
+            every = {
+                "devices": n_dev,
+                "compile_s": all_compile,
+                "wall_s": all_wall,
+                "cpu_s": all_cpu,
+                "fitness_differ": int(np.sum(np.asarray(got.fitness) != ref1[0])),
+                "terms_differ": int(
+                    np.sum(np.any(np.asarray(got.terms) != ref1[1], 1))
+                ),
+                "max_fitness_diff": float(
+                    np.max(np.abs(np.asarray(got.fitness) - ref1[0]))
+                ),
+            }
         twin_reps = 1 if (quick or n >= 5000) else 3
         twin = []
 
@@ -246,13 +283,16 @@ def run(quick: bool = False) -> dict:
                 "bad_unflagged": int(np.sum(bad & unflagged)),
                 "max_err_unflagged": float(err64[unflagged].max(initial=0.0)),
                 "max_err_precision_ok": float(err64[~precision].max(initial=0.0)),
+                "every_core": every,
             }
         )
-        print(f"N = {n}: jax {wall:.3f} s, twin {twin_wall:.3f} s", flush=True)
+        every_s = f", every core {every['wall_s']:.3f} s" if every else ""
+        print(f"N = {n}: jax {wall:.3f} s{every_s}, twin {twin_wall:.3f} s", flush=True)
 
     prof = profile(512 if quick else 5000, 3 if quick else 5, config)
     return {
         "machine": machine(),
+        "devices": n_dev,
         "steps": steps,
         "config": {"n_steps": config.n_steps, "warmup_steps": config.warmup_steps},
         "loop": {
@@ -294,6 +334,34 @@ def markdown(results: dict) -> str:
             f"| {loop['numpy_s_per_genome'] * n / r['jax_wall_s']:,.0f}x "
             f"| {loop['jax_s_per_genome'] * n / r['jax_wall_s']:,.1f}x |"
         )
+    every = [r for r in results["rows"] if r.get("every_core")]
+    if every:
+        d = every[0]["every_core"]["devices"]
+        out += [
+            "",
+            f"Every core, as a run evaluates by default ({d} CPU devices, one per "
+            "core, `sharding.use_every_core`; the batch split over them, "
+            "`sharding.evaluate_sharded`), against the 1-device rows above:",
+            "",
+            "| N | genomes/s | us / genome-step (wall, cpu) | vs twin | vs 1 device "
+            "| fitness = 1 device's (same program) | terms = 1 device's |",
+            "| --- | ---: | --- | ---: | ---: | --- | --- |",
+        ]
+        for r in every:
+            e, n = r["every_core"], r["n"]
+            fit = (
+                "yes"
+                if not e["fitness_differ"]
+                else f"{e['fitness_differ']} differ, by <= {e['max_fitness_diff']:.1e}"
+            )
+            terms = (
+                "yes" if not e["terms_differ"] else f"{e['terms_differ']} rows differ"
+            )
+            out.append(
+                f"| {n} | {n / e['wall_s']:,.0f} | {us(e['wall_s'], n):.3f}, "
+                f"{us(e['cpu_s'], n):.3f} | {r['twin_wall_s'] / e['wall_s']:.1f}x "
+                f"| {r['jax_wall_s'] / e['wall_s']:.2f}x | {fit} | {terms} |"
+            )
     out += [
         "",
         f"JAX: median of {results['rows'][0]['jax_reps']} runs after the "

@@ -7,6 +7,9 @@ step; an evaluation of N genomes over T steps is N * T genome-steps):
 - against the device count (1, 2, 4 forced CPU devices,
   ``XLA_FLAGS=--xla_force_host_platform_device_count=4``, in a subprocess),
   ``cpgevo.evolve.sharding.evaluate_sharded`` at a fixed N;
+- as a run evaluates by default (a subprocess with no XLA flag that calls
+  ``sharding.use_every_core``: one CPU device per core) at N = 5000, against
+  one of its devices, interleaved;
 - the FLOPs of one genome-step, counted by hand from the code and by XLA
   (``jit(...).lower(...).compile().cost_analysis()`` of each stage: XLA counts
   a loop body once, so the stages are compiled apart and the oscillator's
@@ -40,6 +43,7 @@ from cpgevo.cpg import gait, genome, oscillator  # noqa: E402
 from cpgevo.planar import fitness, walker2d  # noqa: E402
 
 SIZES = (64, 256, 1024, 4096, 20000)
+CPU_DEVICES_ENV = "CPGEVO_CPU_DEVICES"  # sharding.CPU_DEVICES_ENV, unimported here
 DEVICES = (1, 2, 4)
 # A shorter walk than the default 600 steps: throughput per genome-step does
 # not depend on T once T is past a few steps, and N = 20 000 stays quick.
@@ -230,21 +234,62 @@ def _devices_child(n: int, reps: int) -> None:
     print("DEVICES " + json.dumps(rows), flush=True)
 
 
+def _default_child(n: int, reps: int) -> None:
+    """In the subprocess (no flag): every core, as a run, against 1 device."""
+    from cpgevo.evolve import sharding
+
+    sharding.use_every_core()
+    params, osc, config = fitness.default_params(), oscillator.default_params(), WALK
+    steps = config.warmup_steps + config.n_steps
+    genes = genome.sample(jax.random.key(0), n)
+
+    def evaluate(g):
+        return fitness.evaluate(g, params, config, osc)
+
+    runs = {
+        d: (lambda d=d: sharding.evaluate_sharded(evaluate, genes, d)) for d in (0, 1)
+    }
+    outs = {d: jax.block_until_ready(fn()) for d, fn in runs.items()}
+    times = {0: [], 1: []}
+    for _ in range(reps):  # interleaved: load changes hit both alike
+        for d, fn in runs.items():
+            times[d].append(_median_s(fn, 1))
+    row = {
+        "devices": len(sharding.resolve_devices(0)),
+        "n": n,
+        "rate": n * steps / statistics.median(times[0]),
+        "rate_1": n * steps / statistics.median(times[1]),
+        "same_as_1": bool(np.array_equal(outs[0].fitness, outs[1].fitness)),
+    }
+    print("DEFAULT " + json.dumps(row), flush=True)
+
+
+def _child(flag: str, tag: str, n: int, reps: int, env: dict):
+    """Run this module with ``flag`` in a subprocess; its ``tag`` JSON line."""
+    env = {**env, "JAX_PLATFORMS": "cpu"}
+    proc = subprocess.run(
+        [sys.executable, "-m", "benchmarks.scaling", flag, str(n), "--reps", str(reps)],
+        capture_output=True, text=True, env=env, timeout=900,
+    )  # fmt: skip
+    lines = [x for x in proc.stdout.splitlines() if x.startswith(tag + " ")]
+    if proc.returncode != 0 or not lines:
+        raise RuntimeError(f"{flag} subprocess failed: {proc.stderr[-2000:]}")
+    return json.loads(lines[-1][len(tag) + 1 :])
+
+
+def throughput_default(n: int = 5000, reps: int = 5) -> dict:
+    """As a run evaluates with no flag: one CPU device per core."""
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    env.pop(CPU_DEVICES_ENV, None)
+    return _child("--default-child", "DEFAULT", n, reps, env)
+
+
 def throughput_vs_devices(n: int = 4096, reps: int = 3) -> list[dict]:
     env = dict(os.environ)
     env["XLA_FLAGS"] = (
         env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=4"
     ).strip()
-    env["JAX_PLATFORMS"] = "cpu"
-    proc = subprocess.run(
-        [sys.executable, "-m", "benchmarks.scaling", "--devices-child", str(n),
-         "--reps", str(reps)],
-        capture_output=True, text=True, env=env, timeout=900,
-    )  # fmt: skip
-    lines = [x for x in proc.stdout.splitlines() if x.startswith("DEVICES ")]
-    if proc.returncode != 0 or not lines:
-        raise RuntimeError(f"device-count subprocess failed: {proc.stderr[-2000:]}")
-    return json.loads(lines[-1][len("DEVICES ") :])
+    return _child("--devices-child", "DEVICES", n, reps, env)
 
 
 def run(quick: bool = False, plot: str | os.PathLike | None = None) -> dict:
@@ -258,6 +303,7 @@ def run(quick: bool = False, plot: str | os.PathLike | None = None) -> dict:
         "cpu": cpu_peak(),
         "vs_n": throughput_vs_n(sizes, reps),
         "vs_devices": throughput_vs_devices(1024 if quick else 4096, reps),
+        "default": throughput_default(1024 if quick else 5000, reps),
         "backend": jax.default_backend(),
     }
     if plot is not None:
@@ -372,6 +418,17 @@ def markdown(result: dict, plot_name: str | None = None) -> str:
         "weighted sum of them, which XLA:CPU rounds differently in the "
         "partitioned program at large per-device batches (docs/scaling.md).",
     ]
+    d = result.get("default")
+    if d:
+        out += [
+            "",
+            f"As a run evaluates by default (no flag: {d['devices']} CPU devices, "
+            "one per core, `sharding.use_every_core`), N = "
+            f"{d['n']:,}: {d['rate']:,.0f} genome-steps/s, {d['rate'] / roof:.1%} of "
+            f"the roofline, {d['rate'] / d['rate_1']:.2f}x one of its devices "
+            f"({d['rate_1']:,.0f}, interleaved in the same process); fitness "
+            f"{'equal' if d['same_as_1'] else 'NOT equal'} to the 1-device run's.",
+        ]
     if plot_name:
         out += ["", f"![scaling curves]({plot_name})"]
     return "\n".join(out) + "\n"
@@ -383,9 +440,13 @@ def main(argv=None) -> None:
     p.add_argument("--plot", default=None, help="write the plot here (PNG)")
     p.add_argument("--reps", type=int, default=3, help=argparse.SUPPRESS)
     p.add_argument("--devices-child", type=int, default=None, help=argparse.SUPPRESS)
+    p.add_argument("--default-child", type=int, default=None, help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.devices_child is not None:
         _devices_child(args.devices_child, args.reps)
+        return
+    if args.default_child is not None:
+        _default_child(args.default_child, args.reps)
         return
     result = run(args.quick, args.plot)
     print(markdown(result, args.plot and Path(args.plot).name))

@@ -179,7 +179,8 @@ def _add_devices(p):
         type=int,
         metavar="N",
         help="run.devices: shard over the first N devices (default: the config's; "
-        "0 = every local device); see docs/scaling.md",
+        "0 = every local device: on a CPU one per core, or $CPGEVO_CPU_DEVICES, "
+        "or XLA_FLAGS' forced count); see docs/scaling.md",
     )
 
 
@@ -247,6 +248,13 @@ def _add_evolve(sub):
     )
     p.add_argument(
         "--children", type=int, help="evolution.children, k (default: preset)"
+    )
+    p.add_argument(
+        "--sequential",
+        action="store_true",
+        help="evolution.speculative = false: walk a k = 1 run's children one "
+        "generation at a time, as runs before 2026-12-21 did (default: the "
+        "config's; the speculative batches are on in every preset)",
     )
     _add_physics(p)
     _add_robot(p)
@@ -334,6 +342,7 @@ def _evolve_config(args):
             "evolution.generations": args.generations,
             "evolution.population": args.population,
             "evolution.children": args.children,
+            "evolution.speculative": False if args.sequential else None,
             "run.devices": args.devices,
             "physics.kind": args.physics,
             "physics.feedback": args.feedback,
@@ -1064,7 +1073,10 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     try:
         setup_jax()
-        if hasattr(args, "distributed"):  # before the command touches JAX
+        if hasattr(args, "distributed"):  # evolve, resume, sweep: a run
+            from cpgevo.evolve import sharding
+
+            sharding.use_every_core()  # before the command touches JAX
             _join(args)
         return _COMMANDS[args.command][1](args) or 0
     except (CpgevoError, FileNotFoundError) as err:

@@ -9,6 +9,11 @@ from cpgevo import jaxcache
 
 jax.config.update("jax_numpy_rank_promotion", "raise")
 jaxcache.setup()  # $CPGEVO_JAX_CACHE (``off`` disables it), as the CLI does
+# Start JAX's backends now, so that a test's in-process `cli.main(["evolve",
+# ...])` never turns on one CPU device per core for the tests after it
+# (`sharding.use_every_core` changes nothing once they exist); the CLI in a
+# subprocess uses every core, as it does for a user.
+jax.devices()
 
 
 @pytest.fixture(scope="session")

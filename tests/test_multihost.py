@@ -50,6 +50,9 @@ def _free_port() -> int:
 def _env(**extra) -> dict:
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
     env["JAX_PLATFORMS"] = "cpu"
+    # One CPU device per process (the command line would give one per core):
+    # the pair is compared with one process on two forced devices.
+    env["CPGEVO_CPU_DEVICES"] = "1"
     env["CPGEVO_JAX_CACHE"] = jax.config.jax_compilation_cache_dir or "off"
     env.update(extra)
     return env

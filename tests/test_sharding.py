@@ -50,6 +50,32 @@ def test_device_counts():
             sharding.resolve_devices(bad)
 
 
+def test_one_cpu_device_per_core_unless_told(monkeypatch):
+    monkeypatch.delenv("XLA_FLAGS", raising=False)
+    monkeypatch.delenv(sharding.CPU_DEVICES_ENV, raising=False)
+    assert sharding.cpu_device_count() == sharding.available_cores() >= 1
+    assert sharding.available_cores() <= (os.cpu_count() or 1)
+    monkeypatch.setenv(sharding.CPU_DEVICES_ENV, "3")
+    assert sharding.cpu_device_count() == 3
+    monkeypatch.setenv("XLA_FLAGS", "--xla_force_host_platform_device_count=4")
+    assert sharding.cpu_device_count() is None  # the user's flag wins
+    monkeypatch.delenv("XLA_FLAGS")
+    jax.devices()
+    assert sharding.use_every_core() is None  # JAX has started: no change
+    for bad in ("0", "two", "-1", "1.5", "100000"):
+        monkeypatch.setenv(sharding.CPU_DEVICES_ENV, bad)
+        with pytest.raises(ConfigError, match="CPGEVO_CPU_DEVICES must be an integer"):
+            sharding.cpu_device_count()
+
+
+def test_cli_bad_cpu_devices_is_one_line(tmp_path, capsys, monkeypatch):
+    monkeypatch.setenv(sharding.CPU_DEVICES_ENV, "many")
+    out = tmp_path / "r"
+    assert cli.main(["evolve", "--out", str(out)]) == 2 and not out.exists()
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "CPGEVO_CPU_DEVICES" in err
+
+
 def test_sharded_batch_on_one_device_is_the_function():
     fn = jax.vmap(lambda g: (jnp.sum(g**2), g * 2.0))
     g = jnp.arange(12.0).reshape(6, 2)
@@ -174,6 +200,55 @@ def test_one_and_four_devices_give_the_same_run(tmp_path):
     _assert_close(one["run"], four["run"])
     for name in ("a", "b", "c"):
         _assert_close(one["sweep"][name], four["sweep"][name])
+
+
+TINY_TOML = """
+[evolution]
+population = 30
+generations = 6
+children = 6
+seed = 2
+[run]
+chunk = 3
+checkpoint_every = 3
+log_every = 3
+figures = false
+[fitness]
+n_steps = 20
+warmup_steps = 5
+"""
+
+
+def _cli_run(tmp_path, name: str, **env_vars) -> tuple[dict, str]:
+    toml = tmp_path / "tiny.toml"
+    toml.write_text(TINY_TOML)
+    env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS",)}
+    env.pop(sharding.CPU_DEVICES_ENV, None)
+    env.update(JAX_PLATFORMS="cpu", **env_vars)
+    out = tmp_path / name
+    cmd = [sys.executable, "-m", "cpgevo.cli", "evolve", "--config", str(toml)]
+    proc = subprocess.run(
+        [*cmd, "--out", str(out), "--no-progress"],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=600,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return json.loads((out / "best.json").read_text()), proc.stdout + proc.stderr
+
+
+@pytest.mark.slow
+def test_the_command_line_uses_every_core_with_the_one_device_result(tmp_path):
+    """`cpgevo evolve` with no flag asks XLA for one CPU device per core
+    ($CPGEVO_CPU_DEVICES = 2 stands in for a 2-core machine here, so the test
+    means the same on any machine) and splits the k = 6 children over them;
+    the run is the 1-device run within docs/scaling.md's allowance."""
+    two, log2 = _cli_run(tmp_path, "two", CPGEVO_CPU_DEVICES="2")
+    one, log1 = _cli_run(tmp_path, "one", CPGEVO_CPU_DEVICES="1")
+    assert "on 2 cpu devices" in log2 and "cpu devices" not in log1
+    assert one["fitness"] == two["fitness"]
+    _assert_close(one, two)
 
 
 BALANCE = textwrap.dedent(

@@ -8,6 +8,7 @@ so each test can assert that the case it is about really happened.
 """
 
 import dataclasses
+import json
 
 import jax
 import jax.numpy as jnp
@@ -15,7 +16,7 @@ import numpy as np
 import pytest
 
 from cpgevo.errors import ConfigError
-from cpgevo.evolve import checkpoint, config, evolution, ssga
+from cpgevo.evolve import checkpoint, config, evolution, runfolder, ssga
 from cpgevo.planar import fitness
 
 
@@ -202,14 +203,25 @@ def test_real_planar_fitness_bit_for_bit():
     assert np.all(on[2]["best"] < fitness.WORST_FITNESS)
 
 
-def test_old_config_without_the_settings_keeps_the_sequential_loop():
+def test_on_by_default_and_old_run_folders_keep_the_sequential_loop(tmp_path):
+    """A new config is speculative; a config.json written before the key
+    existed (runs until 2026-12-20) resumes generation by generation."""
+    assert config.preset("quick").evolution.speculative is True
+    assert config.preset("paper").evolution.speculative is True
     cfg = make_cfg()
     d = config.to_dict(cfg)
     del d["evolution"]["speculative"], d["evolution"]["speculative_batch"]
-    old = config.from_dict(d)
+    assert config.from_dict(d).evolution.speculative is True  # a new TOML
+    old = config.from_stored(d)
     assert old.evolution.speculative is False
     assert old.evolution.speculative_batch == config.EvolutionConfig().speculative_batch
     assert evolution._speculative_width(old, False) == 0
+    run_dir = tmp_path / "old"
+    run_dir.mkdir()
+    (run_dir / runfolder.CONFIG_FILE).write_text(
+        json.dumps({"kind": "run", "config": d, "layout_version": 1})
+    )
+    assert runfolder.read_config(run_dir)[1].evolution.speculative is False
 
 
 @pytest.mark.parametrize(

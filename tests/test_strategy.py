@@ -198,7 +198,6 @@ def test_a_sweep_with_a_strategy_resumes_and_matches_its_single_runs(tmp_path):
         ({"sigma": -0.1, "strategy": "snes"}, "evolution.sigma must be"),
         ({"strategy": "cma_es", "children": 1}, "children must be >= 2 with"),
         ({"strategy": "open_es", "children": 5}, "must be even with strategy"),
-        ({"strategy": "snes", "children": 4, "speculative": True}, "speculative"),
         ({"strategy": 3}, "evolution.strategy: expected a string"),
     ],
 )

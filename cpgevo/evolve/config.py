@@ -73,11 +73,12 @@ class EvolutionConfig:
         seed: PRNG seed of the run.
         speculative: with children = 1, make and walk the children of the
             coming generations as one batch and keep them while they are the
-            sequential run's (docs/evolution.md, "Speculative k = 1"): 2.5-3.6x
-            faster. Exact for a batch-independent fitness; the planar walker's
-            in-loop k = 1 walk rounds the ZMP term's last bit differently, so
-            off (the default) keeps today's results. No effect with
-            children > 1, in a sweep or a 3-D run.
+            sequential run's (docs/evolution.md, "Speculative k = 1"): 2.5-4x
+            faster. On by default since 2026-12-21. Exact for a
+            batch-independent fitness; the planar walker's in-loop k = 1 walk
+            rounds the ZMP term's last bit differently, so off reproduces the
+            runs made before (a config.json without the key is off). No effect
+            with children > 1, a strategy, in a sweep or a 3-D run.
         speculative_batch: B, children per speculative batch (>= 1; at most
             ``run.chunk`` of them are used).
         sigma: a strategy's initial step size, in units of each gene's range
@@ -92,7 +93,7 @@ class EvolutionConfig:
     beta: float = 0.01
     r_max: float = 0.5
     seed: int = 0
-    speculative: bool = False
+    speculative: bool = True
     speculative_batch: int = 16
     strategy: str = "ssga"
     sigma: float = 0.1
@@ -539,10 +540,6 @@ def _validate_strategy(ev: EvolutionConfig) -> None:
         f"evolution.children must be even with strategy = 'open_es' "
         f"(antithetic pairs), got {ev.children}",
     )
-    _check(
-        not ev.speculative,
-        f"evolution.speculative applies to strategy = 'ssga' only, not {ev.strategy!r}",
-    )
 
 
 def validate_fitness_params(fp, where: str) -> None:
@@ -582,6 +579,23 @@ def _validate_clearance(fc) -> None:
 def preset(name: str) -> RunConfig:
     """A preset run config: ``paper``, ``quick`` or ``fast``."""
     return from_dict({"preset": name})
+
+
+# Settings whose default changed: a stored config.json without the key was
+# written before it existed and ran the old way, so it resumes the old way.
+_STORED_DEFAULTS = {("evolution", "speculative"): False}
+
+
+def from_stored(data: Mapping[str, Any]) -> RunConfig:
+    """``from_dict`` for a run folder's stored config (``config.json``): a
+    key in ``_STORED_DEFAULTS`` that the file lacks takes its old value, not
+    today's default."""
+    if isinstance(data, Mapping):
+        data = {k: dict(v) if isinstance(v, Mapping) else v for k, v in data.items()}
+        for (section, key), old in _STORED_DEFAULTS.items():
+            if isinstance(data.get(section), dict):
+                data[section].setdefault(key, old)
+    return from_dict(data)
 
 
 def from_dict(data: Mapping[str, Any], base: RunConfig | None = None) -> RunConfig:

@@ -297,11 +297,12 @@ def _mesh(cfg: config.RunConfig):
 
 def _speculative_width(cfg: config.RunConfig, batched: bool) -> int:
     """Children proposed per batch by the speculative k = 1 loop, or 0 for the
-    generation-by-generation one: a sweep (vmapped), a batched k > 1 run and a
-    3-D run keep that; a batch never spans more than one chunk."""
+    generation-by-generation one: a sweep (vmapped), a batched k > 1 run, a
+    strategy and a 3-D run keep that; a batch never spans more than one chunk."""
     ev = cfg.evolution
     three_d = cfg.physics is not None and cfg.physics.three_d
-    if batched or three_d or ev.children != 1 or not ev.speculative:
+    sequential = batched or three_d or ev.strategy != "ssga" or ev.children != 1
+    if sequential or not ev.speculative:
         return 0
     return min(ev.speculative_batch, cfg.run.chunk)
 
@@ -1089,11 +1090,14 @@ def _loop(
             keys = jnp.stack([jax.random.key(r.seed) for r in sweep.runs])
         else:
             keys = jax.random.key(cfg.evolution.seed)
+        init_mesh = _mesh(cfg)
+        n_dev = init_mesh.devices.size
+        platform = init_mesh.devices.flat[0].platform
         log(
             f"cpgevo: evaluating the initial population of {cfg.evolution.population}"
             + (f" x {len(members)} runs" if batched else "")
+            + (f" on {n_dev} {platform} devices" if n_dev > 1 else "")
         )
-        init_mesh = _mesh(cfg)
         args = (keys, fparams)
         if seed_genes is not None:
             genes0 = jnp.asarray(seed_genes, jnp.float32)

@@ -351,7 +351,7 @@ def check_resume_config(
             f"{cpgevo.__version__} reads layout {checkpoint.LAYOUT_VERSION}"
         )
     try:  # a section the run's cpgevo did not have yet takes its default
-        stored = config.to_dict(config.from_dict(record["config"]))
+        stored = config.to_dict(config.from_stored(record["config"]))
     except ConfigError:
         stored = record["config"]
     changes = [
@@ -392,7 +392,7 @@ def read_config(run_dir: Path) -> tuple[dict, config.RunConfig]:
         raise MissingPathError(f"{run_dir} is not a run folder (no {CONFIG_FILE})")
     record = read_record(run_dir)
     try:
-        cfg = config.from_dict(record["config"])
+        cfg = config.from_stored(record["config"])
     except (KeyError, TypeError) as err:
         raise CheckpointError(f"{path} is malformed: {err}") from None
     except ConfigError as err:

@@ -34,7 +34,10 @@ callbacks walk its own rows.
 
 from __future__ import annotations
 
+import math
+import os
 from collections.abc import Callable, Sequence
+from pathlib import Path
 from typing import Any
 
 import jax
@@ -45,6 +48,73 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from cpgevo.errors import ConfigError
 
 AXIS = "batch"
+
+CPU_DEVICES_ENV = "CPGEVO_CPU_DEVICES"
+FORCE_FLAG = "xla_force_host_platform_device_count"
+MAX_CPU_DEVICES = 1024  # each device has its own XLA runtime state
+
+
+def available_cores() -> int:
+    """The cores this process may use: its CPU affinity (``taskset``, a
+    cpuset), capped by a cgroup v2 CPU quota (a container's ``--cpus``)."""
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):  # not Linux
+        cores = os.cpu_count() or 1
+    try:
+        quota, period = Path("/sys/fs/cgroup/cpu.max").read_text().split()[:2]
+        if quota != "max":
+            cores = min(cores, max(1, math.ceil(int(quota) / int(period))))
+    except (OSError, ValueError):
+        pass
+    return max(1, cores)
+
+
+def cpu_device_count() -> int | None:
+    """How many CPU devices :func:`use_every_core` asks XLA for: None where
+    the user chose (``XLA_FLAGS`` with ``--xla_force_host_platform_device_count``),
+    else ``$CPGEVO_CPU_DEVICES`` if set, else :func:`available_cores`.
+    ConfigError for a ``$CPGEVO_CPU_DEVICES`` that is not an integer >= 1."""
+    if FORCE_FLAG in os.environ.get("XLA_FLAGS", ""):
+        return None
+    value = os.environ.get(CPU_DEVICES_ENV, "").strip()
+    if not value:
+        return available_cores()
+    try:
+        n = int(value)
+    except ValueError:
+        n = 0
+    if not 1 <= n <= MAX_CPU_DEVICES:
+        raise ConfigError(
+            f"${CPU_DEVICES_ENV} must be an integer in [1, {MAX_CPU_DEVICES}], "
+            f"got {value!r}"
+        )
+    return n
+
+
+def use_every_core() -> int | None:
+    """One XLA CPU device per core (``jax_num_cpu_devices``), so that a run's
+    batches (``run.devices = 0``, every device) are split over every core with
+    no flag. Call before JAX's first computation, as the command line does for
+    ``evolve``, ``resume`` and ``sweep``; once JAX's backends exist it changes
+    nothing. Returns the count asked for, or None when nothing was set."""
+    n = cpu_device_count()
+    if n is None or _backends_started():
+        return None
+    try:
+        jax.config.update("jax_num_cpu_devices", n)
+    except RuntimeError:  # JAX started after all: it keeps its devices
+        return None
+    return n
+
+
+def _backends_started() -> bool:
+    try:
+        from jax._src import xla_bridge  # no public way to ask (jax 0.10)
+
+        return bool(xla_bridge.backends_are_initialized())
+    except (ImportError, AttributeError):  # another JAX: let the update tell
+        return False
 
 
 def resolve_devices(n: int | None = None) -> list:
