@@ -40,10 +40,10 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from cpgevo.cpg import gait, genome, oscillator  # noqa: E402
+from cpgevo.evolve import sharding  # noqa: E402
 from cpgevo.planar import fitness, walker2d  # noqa: E402
 
 SIZES = (64, 256, 1024, 4096, 20000)
-CPU_DEVICES_ENV = "CPGEVO_CPU_DEVICES"  # sharding.CPU_DEVICES_ENV, unimported here
 DEVICES = (1, 2, 4)
 # A shorter walk than the default 600 steps: throughput per genome-step does
 # not depend on T once T is past a few steps, and N = 20 000 stays quick.
@@ -200,8 +200,6 @@ def throughput_vs_n(sizes=SIZES, reps: int = 3, config=WALK) -> list[dict]:
 
 def _devices_child(n: int, reps: int) -> None:
     """In the subprocess (4 forced devices): rate at 1, 2, 4 devices."""
-    from cpgevo.evolve import sharding
-
     params, osc, config = fitness.default_params(), oscillator.default_params(), WALK
     steps = config.warmup_steps + config.n_steps
     genes = genome.sample(jax.random.key(0), n)
@@ -236,8 +234,6 @@ def _devices_child(n: int, reps: int) -> None:
 
 def _default_child(n: int, reps: int) -> None:
     """In the subprocess (no flag): every core, as a run, against 1 device."""
-    from cpgevo.evolve import sharding
-
     sharding.use_every_core()
     params, osc, config = fitness.default_params(), oscillator.default_params(), WALK
     steps = config.warmup_steps + config.n_steps
@@ -280,7 +276,7 @@ def _child(flag: str, tag: str, n: int, reps: int, env: dict):
 def throughput_default(n: int = 5000, reps: int = 5) -> dict:
     """As a run evaluates with no flag: one CPU device per core."""
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
-    env.pop(CPU_DEVICES_ENV, None)
+    env.pop(sharding.CPU_DEVICES_ENV, None)
     return _child("--default-child", "DEFAULT", n, reps, env)
 
 

@@ -99,22 +99,13 @@ def use_every_core() -> int | None:
     ``evolve``, ``resume`` and ``sweep``; once JAX's backends exist it changes
     nothing. Returns the count asked for, or None when nothing was set."""
     n = cpu_device_count()
-    if n is None or _backends_started():
+    if n is None:
         return None
     try:
         jax.config.update("jax_num_cpu_devices", n)
-    except RuntimeError:  # JAX started after all: it keeps its devices
+    except RuntimeError:  # JAX's backends exist: it keeps its devices
         return None
     return n
-
-
-def _backends_started() -> bool:
-    try:
-        from jax._src import xla_bridge  # no public way to ask (jax 0.10)
-
-        return bool(xla_bridge.backends_are_initialized())
-    except (ImportError, AttributeError):  # another JAX: let the update tell
-        return False
 
 
 def resolve_devices(n: int | None = None) -> list:
