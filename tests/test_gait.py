@@ -359,3 +359,26 @@ def test_min_gap_outside_the_standing_gap_is_a_config_error(feet):
     with pytest.raises(ConfigError, match="foot_clearance"):
         robot.foot_geometry(robot.load_robot(), -0.001)
     assert gait.with_min_gap(feet, 0.0).min_gap == 0.0
+
+
+def test_rollout_genes_rows_do_not_depend_on_the_batch():
+    """Controller.rollout_genes walks the genomes in vmapped groups of
+    ROLLOUT_WIDTH: a genome's targets are the same bits whatever batch it
+    comes in (alone among fewer than the width, in a padded last group, in a
+    full one), and fewer than the width go one at a time (lax.map)."""
+    from cpgevo.cpg.controller import ROLLOUT_WIDTH, Controller
+
+    legs = Controller()
+    genes = genome.sample(jax.random.PRNGKey(7), 2 * ROLLOUT_WIDTH + 3)
+    run = jax.jit(lambda g: legs.rollout_genes(g, 40))
+    full = np.asarray(run(genes))
+    assert full.shape == (len(genes), 40, 12)
+    n = ROLLOUT_WIDTH + 1  # another batch, its last group padded
+    np.testing.assert_array_equal(np.asarray(run(genes[:n])), full[:n])
+    shifted = np.asarray(run(genes[3:]))  # every genome in another group slot
+    np.testing.assert_array_equal(shifted, full[3:])
+    few = genes[:3]
+    one_at_a_time = jax.jit(
+        lambda g: jax.lax.map(lambda x: legs.rollout(*legs.decode(x), 40), g)
+    )
+    np.testing.assert_array_equal(np.asarray(run(few)), np.asarray(one_at_a_time(few)))

@@ -295,7 +295,7 @@ def walk(
         if yaw_u is None:
             yaw_u = ref = y
         else:
-            yaw_u = yaw_u + (y - yaw_u + np.pi) % (2 * np.pi) - np.pi
+            yaw_u = yaw_u + steer.wrap(y - yaw_u)
         if origin is None:
             origin, heading0 = (
                 o[:, 5:7].astype(np.float64),

@@ -103,11 +103,15 @@ def drawn_schedules(physics: PhysicsConfig, seed: int, draw):
 # -- measuring ----------------------------------------------------------------
 
 
+def wrap(angle):
+    """An angle (rad, JAX or NumPy, any shape) wrapped to [-pi, pi)."""
+    return (angle + np.pi) % (2 * np.pi) - np.pi
+
+
 def unwrap(yaw):
     """A heading trace ``[..., T]`` without its 2 pi jumps (JAX or NumPy)."""
     xp = jnp if isinstance(yaw, jax.Array) else np
-    d = xp.diff(yaw, axis=-1)
-    d = (d + np.pi) % (2 * np.pi) - np.pi
+    d = wrap(xp.diff(yaw, axis=-1))
     zero = xp.zeros_like(yaw[..., :1])
     return yaw[..., :1] + xp.concatenate([zero, xp.cumsum(d, axis=-1)], axis=-1)
 
@@ -277,9 +281,9 @@ class Steerer:
 
 def heading_command(target: float, heading: float, gain: float, w_max: float) -> float:
     """The proportional heading controller: yaw rate ``gain * error`` (the
-    error wrapped to (-pi, pi], > 0 when the target is to the left), capped
+    error wrapped to [-pi, pi), > 0 when the target is to the left), capped
     at ``w_max``."""
-    err = (target - heading + np.pi) % (2 * np.pi) - np.pi
+    err = wrap(target - heading)
     return float(np.clip(gain * err, -w_max, w_max))
 
 

@@ -20,6 +20,7 @@ import dataclasses
 from typing import NamedTuple
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from cpgevo.cpg import gait, genome, oscillator
@@ -74,14 +75,44 @@ class Controller:
         return jax.lax.scan(body, osc_state, None, length=n_steps)[1]
 
     def rollout_genes(self, genes: jax.Array, n_steps: int) -> jax.Array:
-        """Targets ``q[N, n_steps, 12]`` of ``genes[N, 53]``, one genome at a
-        time (``lax.map``), so the per-genome code does not depend on how
-        many genomes come together (a vmap lets XLA vectorise differently per
-        width, about 1 ulp apart, and a walk in 3-D can turn on 1e-8 rad).
-        Not a guarantee across programs: measured, a lone genome (N = 1,
-        whose loop XLA unrolls) still differs by an ulp from the same genome
-        among 16 (docs/decisions.md, "Beyond the paper")."""
-        return jax.lax.map(lambda g: self.rollout(*self.decode(g), n_steps), genes)
+        """Targets ``q[N, n_steps, 12]`` of ``genes[N, 53]``, the genomes
+        :data:`ROLLOUT_WIDTH` at a time (a vmap of that width inside a
+        ``lax.map``, the last group padded), so the per-genome code does not
+        depend on how many genomes come together (a vmap of N lets XLA
+        vectorise differently per width, about 1 ulp apart, and a walk in 3-D
+        can turn on 1e-8 rad); fewer than :data:`ROLLOUT_WIDTH` genomes go one
+        at a time (``lax.map``). Measured on the development CPU (AVX-512),
+        both forms give the same bits for every genome of a batch, 4-5x
+        faster in groups at N = 128 (docs/benchmarks.md). Not a guarantee
+        across programs: a lone genome (N = 1, whose loop XLA unrolls) still
+        differs by an ulp from the same genome among 16 (docs/decisions.md,
+        "Beyond the paper")."""
+
+        def one(g):
+            return self.rollout(*self.decode(g), n_steps)
+
+        return map_in_groups(one, genes)
+
+
+# Genomes per vmapped group of ``Controller.rollout_genes``.
+ROLLOUT_WIDTH = 8
+
+
+def map_in_groups(fn, xs: jax.Array, width: int = ROLLOUT_WIDTH) -> jax.Array:
+    """``fn`` over the leading axis of ``xs``, ``width`` rows at a time (a vmap
+    of ``width`` inside a ``lax.map``; the last group padded with copies of
+    the first row, their results dropped); fewer than ``width`` rows one at a
+    time. Each row's result is independent of the others and of the batch
+    size."""
+    n = xs.shape[0]
+    if n < width:
+        return jax.lax.map(fn, xs)
+    pad = -n % width
+    if pad:
+        xs = jnp.concatenate([xs, jnp.broadcast_to(xs[:1], (pad,) + xs.shape[1:])])
+    groups = xs.reshape((-1, width) + xs.shape[1:])
+    out = jax.lax.map(jax.vmap(fn), groups)
+    return out.reshape((-1,) + out.shape[2:])[:n]
 
 
 class Rhythm(NamedTuple):
