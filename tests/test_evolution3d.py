@@ -322,7 +322,8 @@ def test_presets_and_experiment_configs_load():
     q3 = config.preset("quick3d")
     assert q3.physics.three_d and q3.term_names == physics.TERM_NAMES
     c3 = config.preset("cma3d")  # make run's 3-D stage
-    assert c3.physics.three_d and c3.physics.redraw_every == 10
+    assert c3.physics.three_d and c3.physics.redraw_every == 5
+    assert (c3.evolution.children, c3.evolution.generations) == (32, 25)
     assert c3.evolution.strategy == "cma_es" and q3.evolution.strategy == "ssga"
     root = Path(__file__).resolve().parents[1] / "experiments"
     assert config.load(root / "robust_3d.toml").physics.disturbed

@@ -319,20 +319,22 @@ def _preset_overrides(name: str) -> dict[str, dict[str, Any]]:
     if name == "cma3d":
         # Beyond the paper: `make run`'s 3-D stage (docs/results.md, "Gaits
         # that keep walking"): CMA-ES (evosax) from the planar run's best,
-        # fresh draws of the 6 perturbed starts every 10 generations, 12 s
-        # walks (gaits evolved on 8 s drifted and fell after 8-20 s).
+        # fresh draws of the 6 perturbed starts every 5 generations, 12 s
+        # walks (gaits evolved on 8 s drifted and fell after 8-20 s); 32
+        # candidates a generation for 25 generations (until 2026-12-21 16 for
+        # 50, every 10: 4 of 10 runs walked against 6 of 10, measured).
         return {
             "evolution": {
-                "population": 32,
-                "generations": 50,
-                "children": 16,
+                "population": 64,
+                "generations": 25,
+                "children": 32,
                 "strategy": "cma_es",
                 "sigma": 0.1,
             },
             "run": {"checkpoint_every": 10, "chunk": 5, "log_every": 1},
             "fitness_params": stable,
             "physics": {"kind": "3d", "seconds": 12.0, "starts": 6,
-                        "redraw_every": 10},  # fmt: skip
+                        "redraw_every": 5},  # fmt: skip
         }
     raise ConfigError(
         f"preset: unknown preset {name!r}{_suggest(name, PRESETS)}; "
