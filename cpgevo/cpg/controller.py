@@ -102,8 +102,10 @@ def map_in_groups(fn, xs: jax.Array, width: int = ROLLOUT_WIDTH) -> jax.Array:
     """``fn`` over the leading axis of ``xs``, ``width`` rows at a time (a vmap
     of ``width`` inside a ``lax.map``; the last group padded with copies of
     the first row, their results dropped); fewer than ``width`` rows one at a
-    time. Each row's result is independent of the others and of the batch
-    size."""
+    time. A row's result never depends on the other rows; from ``width`` rows
+    up it runs the same code whatever the batch size, and below ``width`` (the
+    ``lax.map`` of one) it matched the groups to the bit where measured, which
+    XLA does not promise."""
     n = xs.shape[0]
     if n < width:
         return jax.lax.map(fn, xs)
