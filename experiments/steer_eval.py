@@ -17,7 +17,10 @@ Writes steer_eval.json and steer_eval.md in --out (default RUN_DIR). With
 (the fixed gait: one speed, one direction), for comparison. The commands
 go through ``cpgevo steer``'s loops (the heading loop for the yaw rate, the
 speed loop on the CoM's speed: ``cpgevo.body.steer.track_rate``,
-``SpeedTracker``) unless --open-loop (both off) or --no-speed-loop.
+``SpeedTracker``) unless --open-loop (both off) or --no-speed-loop;
+--no-give-up keeps the speed loop on a gait that does not answer (the loop
+before 2026-12-21). --push P pushes every robot once, P N*s sideways for 0.1 s
+7.5-7.8 s into each walk (left and right in turn; the square's walks too).
 """
 
 from __future__ import annotations
@@ -31,15 +34,40 @@ from pathlib import Path
 import numpy as np
 
 from cpgevo.analysis import steer_run
+from cpgevo.body import walk3d
+from cpgevo.errors import ConfigError, CpgevoError
 
 SPEEDS = (0.05, 0.10, 0.15, 0.20)
 TURNS = (-0.3, -0.2, -0.1, 0.0, 0.1, 0.2, 0.3)
 SPEED_TOL, TURN_TOL = 0.03, 0.1
+PUSH_AT_S = 7.5  # s: --push's first push (the second 5 s window starts at 7 s)
 
 
-def _group(gait, plan, seconds, starts, seed):
-    trace = steer_run.walk(gait, plan, seconds, starts, 0.02, seed, keep_qpos=False)
-    return steer_run.measure(trace, seconds)
+def pushes(n: int, impulse: float) -> tuple | None:
+    """``--push``: robot i pushed ``impulse`` N*s for 0.1 s at 7.5 s plus a
+    tenth of a second per i mod 4 (the second window, four phases of a
+    stride), to the left (+y, the world frame) for even i, right for odd;
+    None without a push."""
+    if impulse == 0:
+        return None
+    return tuple(
+        walk3d.Disturbance(
+            push=impulse,
+            push_angle=np.pi / 2 if i % 2 == 0 else -np.pi / 2,
+            push_start=PUSH_AT_S + 0.1 * (i % 4),
+        )
+        for i in range(n)
+    )
+
+
+def _group(gait, plan, seconds, starts, seed, impulse=0.0):
+    trace = steer_run.walk(
+        gait, plan, seconds, starts, 0.02, seed, keep_qpos=False,
+        disturbances=pushes(starts, impulse),
+    )  # fmt: skip
+    m = steer_run.measure(trace, seconds)
+    m["let_go"] = trace["speed_let_go"]
+    return m
 
 
 def _row(name, cmd, m, key, tol):
@@ -61,6 +89,8 @@ def _row(name, cmd, m, key, tol):
         "heading_drift_deg_max": max(
             (abs(r["heading_drift_deg"]) for r in up), default=None
         ),
+        # robots the speed loop let go of (None: no speed loop)
+        "speed_let_go": None if m["let_go"] is None else int(sum(m["let_go"])),
     }
 
 
@@ -89,10 +119,34 @@ def main(argv=None) -> int:
         action="store_true",
         help="the heading loop only: send the speed commands as they are",
     )
+    p.add_argument(
+        "--push",
+        type=float,
+        default=0.0,
+        help="N*s: push every robot once, sideways, 7.5-7.8 s into each walk "
+        "(left and right in turn; 0: no push)",
+    )
+    p.add_argument(
+        "--no-give-up",
+        action="store_true",
+        help="the speed loop never lets go of a gait that does not answer "
+        "(the loop before 2026-12-21)",
+    )
     a = p.parse_args(argv)
+    try:
+        return _run(a)
+    except CpgevoError as err:
+        print(f"steer_eval: {err}", file=sys.stderr)
+        return 2
+
+
+def _run(a) -> int:
+    if not (np.isfinite(a.push) and 0 <= a.push <= 10):
+        raise ConfigError(f"--push must be 0..10 N*s, got {a.push}")
     track = {
         "track_turn": not a.open_loop,
         "track_speed": not (a.open_loop or a.no_speed_loop),
+        "speed_give_up": not a.no_give_up,
     }
     t0 = time.perf_counter()
     gait = steer_run.load(a.run, fixed=a.fixed)
@@ -102,21 +156,22 @@ def main(argv=None) -> int:
     for v in SPEEDS:
         plan = steer_run.Plan("fixed", speed=v, turn=0.0, **track)
         steer_run.check_plan(plan, gait)
-        m = _group(gait, plan, a.seconds, a.starts, a.seed)
+        m = _group(gait, plan, a.seconds, a.starts, a.seed, a.push)
         rows.append(_row("speed", [v, 0.0], m, "speed", SPEED_TOL))
         print(rows[-1], file=sys.stderr, flush=True)
     for w in TURNS:
         plan = steer_run.Plan("fixed", speed=0.1, turn=w, **track)
         steer_run.check_plan(plan, gait)
-        m = _group(gait, plan, a.seconds, a.starts, a.seed)
+        m = _group(gait, plan, a.seconds, a.starts, a.seed, a.push)
         rows.append(_row("turn", [0.1, w], m, "turn", TURN_TOL))
         print(rows[-1], file=sys.stderr, flush=True)
     plan = steer_run.Plan(
         "waypoints", speed=0.1, waypoints=steer_run.square(1.0), **track
     )
     trace = steer_run.walk(
-        gait, plan, a.square_seconds, a.square_starts, 0.02, a.seed, keep_qpos=False
-    )
+        gait, plan, a.square_seconds, a.square_starts, 0.02, a.seed,
+        keep_qpos=False, disturbances=pushes(a.square_starts, a.push),
+    )  # fmt: skip
     sq = steer_run.measure(trace, a.square_seconds)
     square = {
         "closed": sq["summary"].get("closed"),
@@ -124,12 +179,14 @@ def main(argv=None) -> int:
         "closest_m": [r["closest_m"] for r in sq["robots"]],
         "reached_s": [r["reached_s"] for r in sq["robots"]],
         "fell_s": [r["fell_s"] for r in sq["robots"]],
+        "speed_let_go": trace["speed_let_go"],
     }
     rec = {
         "run": str(a.run),
         "seconds": a.seconds,
         "starts": a.starts,
         "seed": a.seed,
+        "push_Ns": a.push,
         "loops": track,
         "rows": rows,
         "square": square,

@@ -303,7 +303,7 @@ def test_the_speed_loop_measures_along_the_heading_and_does_not_wind_up(heading)
     obs = _obs_along(0.1, heading, 300)
     sent = [tr.step([0.1], o[None])[0] for o in obs]
     assert np.allclose(sent, 0.1, atol=1e-6)
-    tr = steer.SpeedTracker((0.05, 0.2), 1)
+    tr = steer.SpeedTracker((0.05, 0.2), 1, give_up_s=np.inf)
     obs = _obs_along(0.05, heading, 1000)
     sent = np.array([tr.step([0.1], o[None])[0] for o in obs])
     assert sent[150] > 0.1 and sent.max() == pytest.approx(0.2)
@@ -314,12 +314,55 @@ def test_the_speed_loop_measures_along_the_heading_and_does_not_wind_up(heading)
     ] < 0.1
 
 
+def _obs_speeds(v0, v1, t1, n):
+    """``obs[n, 15]`` of a CoM along x at ``v0`` m/s, then ``v1`` from ``t1`` s."""
+    obs = np.zeros((n, walk3d.N_OBS))
+    t = np.arange(n) * steer.DT
+    obs[:, 5] = np.where(t < t1, v0 * t, v0 * t1 + v1 * (t - t1))
+    return obs
+
+
+def test_the_speed_loop_lets_go_of_a_gait_that_does_not_answer():
+    """Capped for ``SPEED_GIVE_UP_S`` with the speed not moving: the loop
+    sends the command itself until the command changes, then tries again;
+    a gait whose speed rises under the capped command keeps the loop, and
+    a robot at its command is never capped."""
+
+    def sent(obs, v_of_k, **kw):
+        tr = steer.SpeedTracker((0.05, 0.2), 1, **kw)
+        return np.array(
+            [tr.step([v_of_k(k)], o[None])[0] for k, o in enumerate(obs)]
+        ), tr
+
+    deaf = _obs_speeds(0.05, 0.05, 0.0, 1500)
+    out, tr = sent(deaf, lambda k: 0.1)
+    capped = np.flatnonzero(out > 0.199)
+    assert len(capped) and tr.released[0] and out[-1] == 0.1
+    # Let go once capped 2 s in all (the cap reached after about 3 s here).
+    first_ff = np.flatnonzero((out == 0.1) & (np.arange(len(out)) > capped[0]))[0]
+    assert first_ff - capped[0] == pytest.approx(
+        steer.SPEED_GIVE_UP_S / steer.DT, abs=5
+    )
+    assert np.all(out[first_ff:] == 0.1) and tr._integ[0] == 0.0
+    # A new command re-arms it: capped again, then let go again.
+    out, tr = sent(deaf, lambda k: 0.1 if k < 800 else 0.15)
+    assert out[799] == 0.1 and out[850] > 0.199 and out[-1] == 0.15
+    # Never with the give-up off, nor for a gait that answers the cap.
+    out, tr = sent(deaf, lambda k: 0.1, give_up_s=np.inf)
+    assert not tr.released[0] and out[-1] > 0.199
+    out, tr = sent(_obs_speeds(0.05, 0.09, 3.5, 1500), lambda k: 0.1)
+    assert not tr.released[0] and out[-1] > 0.199
+    out, tr = sent(_obs_speeds(0.1, 0.1, 0.0, 1500), lambda k: 0.1)
+    assert not tr.released[0] and np.allclose(out, 0.1, atol=1e-6)
+
+
 def test_the_loops_track_in_c(gait3d):
     """MuJoCo C, 10 s from standing, a weak hip-yaw gain: the heading loop
     takes the yaw rate from a third of a 0.1 rad/s command to within 0.02 of
     it; the speed loop sends more when the walk is slower than commanded
-    and less when faster (this gait's speed hardly follows its pace, so the
-    loop ends at the range's caps)."""
+    and less when faster, up to the range's caps, and since this gait's
+    speed hardly follows its pace it lets go there and ends sending the
+    command itself."""
     from cpgevo.analysis import steer_run
 
     ph = PhysicsConfig(kind="3d", commands=True)
@@ -341,9 +384,36 @@ def test_the_loops_track_in_c(gait3d):
     assert abs(rate - 0.1) < 0.02 < 0.05 < abs(open_rate - 0.1)
     assert sent[:, 1].max() > 0.2  # the loop turned harder than commanded
     (v, _), sent = walk(0.13, 0.0, True)
-    assert v < 0.13 and sent[-1, 0] == pytest.approx(0.2)
+    assert v < 0.13 and sent[:, 0].max() == pytest.approx(0.2)
+    assert sent[-1, 0] == np.float32(0.13)
     (v, _), sent = walk(0.07, 0.0, True)
-    assert v > 0.07 and sent[-1, 0] == pytest.approx(0.05)
+    assert v > 0.07 and sent[:, 0].min() == pytest.approx(0.05)
+    assert sent[-1, 0] == np.float32(0.07)
+
+
+def test_a_steered_walk_takes_pushes(gait3d):
+    """``steer_run.walk(disturbances=...)``: a no-op disturbance is the
+    undisturbed walk bit for bit; a 1 N*s push to the left (+y) for 0.1 s
+    from 0.3 s moves the robot's CoM left of the unpushed one's (2 cm at
+    0.6 s, then it steps back); a count that does not match
+    the robots is one line."""
+    from cpgevo.analysis import steer_run
+    from cpgevo.body.walk3d import Disturbance
+
+    ph = PhysicsConfig(kind="3d", commands=True)
+    K = np.array([0, 3, 0, 1.5], np.float32)
+    g = steer_run.Gait(gait3d, K, None, fterms.default_config(), ph, "default")
+    plan = steer_run.Plan("fixed", speed=0.1, turn=0.0, track_speed=False)
+    none = steer_run.walk(g, plan, 1.0, keep_qpos=False)
+    same = steer_run.walk(g, plan, 1.0, keep_qpos=False, disturbances=(Disturbance(),))
+    assert np.array_equal(none["obs"], same["obs"])
+    push = Disturbance(push=1.0, push_angle=np.pi / 2, push_start=0.3)
+    pushed = steer_run.walk(g, plan, 1.0, keep_qpos=False, disturbances=(push,))
+    assert np.array_equal(pushed["obs"][0, :29], none["obs"][0, :29])
+    left = pushed["obs"][0, :, 6] - none["obs"][0, :, 6]  # CoM y
+    assert left.max() > 0.01 and left.min() > -1e-3
+    with pytest.raises(ConfigError, match="2 disturbances for 1 robots"):
+        steer_run.walk(g, plan, 1.0, disturbances=(push, push))
 
 
 # -- runs and the command -------------------------------------------------------------
@@ -379,6 +449,7 @@ def test_cpgevo_steer_writes_its_report(steer_run_dir, tmp_path, capsys):
     assert rc == 0
     rec = json.loads((out / "steer.json").read_text())
     assert rec["plan"]["kind"] == "fixed" and rec["summary"]["robots"] == 1
+    assert rec["plan"]["speed_give_up"] is True and len(rec["speed_let_go"]) == 1
     assert (out / "steer.png").is_file()
     cap = capsys.readouterr()
     line = [
@@ -446,8 +517,11 @@ def test_steer_eval_tiny(steer_run_dir, tmp_path):
     assert steer_eval.main(args) == 0
     rec = json.loads((out / "steer_eval.json").read_text())
     assert len(rec["rows"]) == len(steer_eval.SPEEDS) + len(steer_eval.TURNS)
-    assert rec["square"]["robots"] == 1
+    assert rec["square"]["robots"] == 1 and rec["push_Ns"] == 0.0
     assert (out / "steer_eval.md").read_text().startswith("| test |")
+    bad = tmp_path / "bad"
+    assert steer_eval.main([str(steer_run_dir), "--push", "-1", "--out", str(bad)]) == 2
+    assert not bad.exists()
 
 
 def test_steer_gains_tiny(steer_run_dir, tmp_path, capsys):

@@ -20,8 +20,10 @@ plans' yaw rates are held by a heading loop (``steer.track_rate``: the
 reference heading the command integrates to, ``gain`` rad/s per rad), and
 every plan's speed by a PI loop on the CoM's speed along the heading over
 the last second (``steer.SpeedTracker``), both sending commands inside the
-run's evolved ranges. The speed loop reads the CoM's true position, as the
-waypoint follower does: a robot would need an estimate of it (odometry).
+run's evolved ranges. The speed loop lets go of a robot whose speed does
+not answer (capped 2 s without the speed moving; ``speed_give_up``, the
+trace's ``speed_let_go``). The speed loop reads the CoM's true position, as
+the waypoint follower does: a robot would need an estimate of it (odometry).
 The trace keeps the plan's commands (``cmd``, what is measured against)
 and what the loops sent to the gait (``sent``).
 
@@ -74,6 +76,7 @@ class Plan:
     reach: float = REACH
     track_turn: bool = True
     track_speed: bool = True
+    speed_give_up: bool = True
 
     def __post_init__(self):
         if self.kind not in PLANS:
@@ -229,17 +232,26 @@ def walk(
     noise: float = 0.02,
     seed: int = 1,
     keep_qpos: bool = True,
+    disturbances: tuple | None = None,
 ) -> dict:
     """Walk the plan: the traces ``obs[B, T, 15]``, ``cmd[B, T, 2]`` (the
     plan's), ``sent[B, T, 2]`` (what the loops sent to the gait), robot 0's
-    ``qpos[T, nq]``, and ``fell_s[B]`` (None: stayed up)."""
+    ``qpos[T, nq]``, and ``fell_s[B]`` (None: stayed up). ``disturbances``:
+    one ``walk3d.Disturbance`` per robot (pushes, model errors), or None."""
     cfg = fitness3d.env_config(gait.fconfig)
     r = walk3d.env(cfg).robot
     if starts:
         qpos0, qvel0 = humanoid.starts(r, starts, noise, seed=seed)
     else:
         qpos0, qvel0 = r.stand_qpos[None], np.zeros((1, r.mj_model.nv))
-    s = steer.Steerer(gait.genes, gait.K, gait.fb, cfg, qpos0, qvel0)
+    if disturbances is not None and len(disturbances) != len(qpos0):
+        raise ConfigError(
+            f"steer: {len(disturbances)} disturbances for {len(qpos0)} robots"
+        )
+    s = steer.Steerer(
+        gait.genes, gait.K, gait.fb, cfg, qpos0, qvel0,
+        None if disturbances is None else tuple(disturbances),
+    )  # fmt: skip
     t_n = walk3d.n_steps(seconds)
     b = s.n
     w_max = max(abs(x) for x in gait.physics.turn_range)
@@ -249,7 +261,11 @@ def walk(
     rate_plan = plan.kind in ("fixed", "table")
     ref = yaw_u = None  # the reference and measured headings, unwrapped
     speed = (
-        steer.SpeedTracker(tuple(gait.physics.speed_range), b)
+        steer.SpeedTracker(
+            tuple(gait.physics.speed_range),
+            b,
+            give_up_s=steer.SPEED_GIVE_UP_S if plan.speed_give_up else np.inf,
+        )
         if plan.track_speed
         else None
     )
@@ -316,6 +332,7 @@ def walk(
         "heading0": heading0,
         "reached_s": reached,
         "waypoints": pts,
+        "speed_let_go": None if speed is None else speed.released.tolist(),
     }
 
 
@@ -460,6 +477,8 @@ def steer_run(
         "seed": seed,
         "command_gains": [float(x) for x in gait.K],
         **measure(trace, seconds),
+        # per robot, whether the speed loop let go of it (None: no loop)
+        "speed_let_go": trace["speed_let_go"],
         "path": _path_record(trace),
     }
     out.mkdir(parents=True, exist_ok=True)

@@ -320,6 +320,12 @@ def track_rate(w, ref, heading, gain: float, w_max: float, limit: float = TRACK_
 
 SPEED_WINDOW_S = 1.0  # s: the speed estimate's sliding window (about a stride)
 SPEED_KP, SPEED_KI = 0.5, 0.5  # m/s per m/s of error, and per m/s*s
+# The loop lets go of a gait that does not answer: capped this long under one
+# command while the measured speed moved less than SPEED_GIVE_UP_GAIN the way
+# the loop pushes (a 1 s window's speed wobbles by about 0.01 m/s).
+SPEED_GIVE_UP_S = 2.0  # s (two speed windows)
+SPEED_GIVE_UP_GAIN = 0.02  # m/s
+SPEED_SETTLE_S = 2.0  # s from the walk's start before a cap counts
 
 
 @dataclasses.dataclass
@@ -328,12 +334,22 @@ class SpeedTracker:
     heading over the last ``SPEED_WINDOW_S`` (the CoM's path, as
     :func:`measure`), the sent command capped at ``v_range`` and the
     integral held while it is (no wind-up). :meth:`step` takes the
-    commands ``v[B]`` and the cycle's ``obs[B, 15]``."""
+    commands ``v[B]`` and the cycle's ``obs[B, 15]``.
+
+    A gait whose speed does not answer its command is let go: once the sent
+    command has been capped for ``give_up_s`` in all under one command (from
+    ``SPEED_SETTLE_S`` into the walk on) while the measured speed has risen
+    (capped low: fallen) by less than ``give_up_gain`` since the first cap,
+    the loop sends the command itself (feedforward only, the integral
+    cleared) until the command changes; ``released[B]`` says which robots it
+    let go. ``give_up_s = inf`` never lets go (the loop before 2026-12-21)."""
 
     v_range: tuple[float, float]
     n: int
     kp: float = SPEED_KP
     ki: float = SPEED_KI
+    give_up_s: float = SPEED_GIVE_UP_S
+    give_up_gain: float = SPEED_GIVE_UP_GAIN
 
     def __post_init__(self):
         self._width = int(round(SPEED_WINDOW_S / DT))
@@ -341,6 +357,10 @@ class SpeedTracker:
         self._k = 0
         self._last = None
         self._integ = np.zeros(self.n)
+        self._v = np.full(self.n, np.nan)  # the last step's command
+        self._capped = np.zeros(self.n, int)  # cycles capped under it
+        self._v_cap = np.zeros(self.n)  # measured speed at its first cap
+        self.released = np.zeros(self.n, bool)
 
     def step(self, v, obs) -> np.ndarray:
         v = np.asarray(v, np.float64)
@@ -356,14 +376,35 @@ class SpeedTracker:
         n = min(self._k, self._width)
         if n == 0:
             return v
-        err = v - self._d.sum(0) / (n * DT)
+        measured = self._d.sum(0) / (n * DT)
+        err = v - measured
         integ = self._integ + err * DT
         raw = v + self.kp * err + self.ki * integ
         lo, hi = self.v_range
         # Integrate unless the command is capped and the error pushes further.
         wind = ((raw > hi) & (err > 0)) | ((raw < lo) & (err < 0))
         self._integ = np.where(wind, self._integ, integ)
-        return np.clip(v + self.kp * err + self.ki * self._integ, lo, hi)
+        # Each command starts afresh: its first cap notes the measured speed,
+        # and the loop lets go once it has been capped give_up_s in all
+        # without the speed having moved give_up_gain from there.
+        new = v != self._v
+        self._v = v.copy()  # the caller may reuse its array
+        self.released &= ~new
+        self._capped = np.where(new, 0, self._capped)
+        # Not while the walk starts (a robot still speeding up from standing
+        # would seem to answer the cap).
+        wind_counted = wind & (self._k * DT >= SPEED_SETTLE_S - 1e-9)
+        start = wind_counted & (self._capped == 0)
+        self._v_cap = np.where(start, measured, self._v_cap)
+        self._capped = self._capped + (wind_counted & ~self.released)
+        moved = (measured - self._v_cap) * np.sign(err)
+        let_go = (self._capped * DT >= self.give_up_s - 1e-9) & (
+            moved < self.give_up_gain
+        )
+        self.released |= let_go
+        self._integ = np.where(self.released, 0.0, self._integ)
+        out = np.clip(v + self.kp * err + self.ki * self._integ, lo, hi)
+        return np.where(self.released, v, out)
 
 
 def check_commands(v, w, physics: PhysicsConfig | None) -> None:
