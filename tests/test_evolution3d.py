@@ -180,6 +180,30 @@ def test_3d_resume_equals_uninterrupted(tmp_path, run3d, planar_run):
     assert (run3d / "best.json").read_text() == (part / "best.json").read_text()
 
 
+def test_a_3d_run_can_end_with_the_robustness_report(tmp_path, planar_run, monkeypatch):
+    """``[run] check = "quick"``: the finished run's best goes through
+    ``cpgevo check --quick`` into the run folder (walks shortened here);
+    ``"walk"`` (the default) writes walk_check.json only; an unknown check is
+    one line."""
+    import functools
+
+    from cpgevo.body import check
+
+    short = functools.partial(check.run_check, seconds=0.5, starts=4)
+    monkeypatch.setattr(check, "run_check", short)
+    lines = []
+    out = tmp_path / "run"
+    cfg = tiny3d(run={"check": "quick"}, evolution={"generations": 2})
+    evolution.evolve(cfg, out, init_from=planar_run, progress=False, log=lines.append)
+    c = json.loads((out / "check.json").read_text())
+    assert c["quick"] is True and c["seconds"] == 0.5 and len(c["variations"]) == 3
+    assert (out / "check.md").is_file() and (out / "walk_check.json").is_file()
+    assert any(x.startswith("cpgevo check:") for x in lines)
+    assert config.from_dict({"preset": "quick3d"}).run.check == "walk"
+    with pytest.raises(ConfigError, match="run.check: unknown check 'ful'.*'full'"):
+        tiny3d(run={"check": "ful"})
+
+
 def test_3d_chunk_compiles_once(tmp_path, run3d, planar_run):
     """The 3-D evaluator is one object per (physics, seed): a second run and a
     resume in the same process reuse the compiled chunk."""
@@ -443,6 +467,34 @@ def test_init_from_bad_sources(tmp_path, planar_run):
     with pytest.raises(ConfigError, match="this run's have 53 genes"):
         evolution.evolve(cfg, out, init_from=bad, **quiet())
     assert not out.exists()  # nothing written
+
+
+def test_seeding_from_a_planar_gait_that_stands_is_noted(tmp_path, planar_run, run3d):
+    """A planar source whose best barely walks (mean |d_v - speed| >= 0.9 d_v)
+    gets one note line; one that walks, a 3-D source and an unreadable
+    best.json get none."""
+    import shutil
+
+    src = tmp_path / "planar"
+    shutil.copytree(planar_run, src)
+    best = json.loads((src / "best.json").read_text())
+
+    def notes(err):
+        best["terms"]["speed_error"] = err
+        (src / "best.json").write_text(json.dumps(best))
+        lines = []
+        evolution._notes_on_source(src, tiny3d(), lines.append)
+        return lines
+
+    (line,) = notes(0.099)
+    assert "barely walks in the plane" in line and "0.099 of d_v 0.1 m/s" in line
+    assert notes(0.06) == []
+    lines = []
+    evolution._notes_on_source(run3d, tiny3d(), lines.append)
+    assert lines == []
+    (src / "best.json").write_text("{")
+    evolution._notes_on_source(src, tiny3d(), lines.append)
+    assert lines == []
 
 
 def test_init_from_fills_a_small_source(planar_run):

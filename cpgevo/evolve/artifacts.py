@@ -197,16 +197,29 @@ def _feedback_record(fb, n_evolved: int) -> dict:
 
 
 def _check_3d(run_dir: Path, cfg, genes, fb, log) -> None:
-    """A 3-D run's best in MuJoCo C beyond its horizon (``walk_check.json``)."""
+    """A 3-D run's best in MuJoCo C beyond its horizon (``walk_check.json``),
+    then with ``[run] check = "quick"`` or ``"full"`` the robustness report
+    (``cpgevo check``, no video)."""
+    from cpgevo.body import check as body_check
     from cpgevo.body import fitness3d
 
     try:
         check = fitness3d.check_walk(genes, cfg.fitness, fb=fb)
         write_json(run_dir / CHECK_FILE, check)
         log("cpgevo: " + describe_check(check))
-        log(f"cpgevo: pushes, model errors, slopes: cpgevo check {run_dir}")
     except Exception as err:  # a check must not lose a finished run
         log(f"cpgevo: warning: the MuJoCo C check of the best failed: {err}")
+    if cfg.run.check == "walk":
+        log(f"cpgevo: pushes, model errors, slopes: cpgevo check {run_dir}")
+        return
+    try:
+        quick = cfg.run.check == "quick"
+        c = body_check.run_check(genes, cfg.fitness, fb=fb, quick=quick, log=log)
+        c["robot"] = robot_record(cfg.fitness)
+        body_check.write(run_dir, c)
+        log(body_check.summary(c))
+    except Exception as err:  # as above: the run is kept
+        log(f"cpgevo: warning: cpgevo check of the best failed: {err}")
 
 
 def check_run(

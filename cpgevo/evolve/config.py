@@ -114,6 +114,10 @@ class RunSettings:
             checked against the machine when the run starts). Free to change
             on resume: the walks are the same on any device count, up to
             the last bit of a few numbers (docs/scaling.md).
+        check: what a finished 3-D run checks its best with (beyond the
+            paper): ``"walk"`` the MuJoCo C walks of ``walk_check.json``;
+            ``"quick"`` and ``"full"`` also ``cpgevo check`` (``--quick`` or
+            the whole report, without the video) into the run folder.
     """
 
     checkpoint_every: int = 1000
@@ -122,6 +126,7 @@ class RunSettings:
     log_every: int = 50
     figures: bool = True
     devices: int = 0
+    check: str = "walk"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -219,6 +224,9 @@ class SweepConfig:
     runs: tuple[SweepRun, ...]
 
 
+# What a finished 3-D run checks its best with (RunSettings.check).
+RUN_CHECKS = ("walk", "quick", "full")
+
 # Fields that may differ on resume (given explicitly); everything else must match.
 RESUMABLE_CHANGES = (
     "preset",  # a label: the values below it are what count
@@ -230,6 +238,7 @@ RESUMABLE_CHANGES = (
     "run.chunk",
     "run.log_every",
     "run.figures",
+    "run.check",
 )
 
 # Fields that may differ on resume without being named: where the run runs, not
@@ -492,6 +501,11 @@ def validate(cfg: RunConfig) -> RunConfig:
     _check(
         run.devices >= 0,
         f"run.devices must be >= 1, or 0 for every device, got {run.devices}",
+    )
+    _check(
+        run.check in RUN_CHECKS,
+        f"run.check: unknown check {run.check!r}{_suggest(run.check, RUN_CHECKS)}; "
+        f"choose one of {', '.join(RUN_CHECKS)}",
     )
     validate_fitness_params(cfg.fitness_params, "fitness_params")
     if cfg.fitness.model or cfg.fitness.joint_map:

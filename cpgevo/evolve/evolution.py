@@ -696,16 +696,28 @@ def preflight(
         )
         multihost.check_same("seed populations", seed_record)
         if multihost.is_primary():
-            _note_other_robot(Path(init_from), cfg, log)
+            _notes_on_source(Path(init_from), cfg, log)
     if new_dir is not None:
         multihost.on_primary(runfolder.prepare_new, new_dir)
     return seed_genes, seed_record
 
 
-def _note_other_robot(src: Path, cfg: config.RunConfig, log) -> None:
+def _notes_on_source(src: Path, cfg: config.RunConfig, log) -> None:
+    """The notes on an ``--init-from`` source, its config.json read once."""
+    try:
+        record, src_cfg = runfolder.read_config(src)
+    except CpgevoError:  # the seeding read it; here only the notes are lost
+        log(f"note: --init-from {src}: its robot could not be read")
+        return
+    _note_other_robot(src, src_cfg, cfg, log)
+    if cfg.physics.three_d:
+        _note_standing_source(src, record, src_cfg, log)
+
+
+def _note_other_robot(src: Path, src_cfg: config.RunConfig, cfg, log) -> None:
     """One line when ``--init-from`` seeds from a run on another robot."""
     try:
-        src_fit = runfolder.read_config(src)[1].fitness
+        src_fit = src_cfg.fitness
         ours = (cfg.fitness.model, cfg.fitness.joint_map)
         if (src_fit.model, src_fit.joint_map) != ours:
             log(
@@ -714,6 +726,32 @@ def _note_other_robot(src: Path, cfg: config.RunConfig, log) -> None:
             )
     except CpgevoError:  # the source's robot is gone: its genes still seed
         log(f"note: --init-from {src}: its robot could not be read")
+
+
+# A planar best whose mean |d_v - speed| is at least this fraction of d_v barely
+# walks: 2 of 15 quick runs (docs/results.md, "Gaits that keep walking").
+STANDING_SPEED_ERROR = 0.9
+
+
+def _note_standing_source(src: Path, record: dict, src_cfg, log) -> None:
+    """One line when a 3-D run is seeded from a planar run whose best barely
+    walks in the plane (the run goes on as asked)."""
+    try:
+        best = runfolder.best_file(src)
+        if record.get("kind") == "sweep" or src_cfg.physics.three_d or best is None:
+            return
+        err = float(runfolder.read_json(best)["terms"]["speed_error"])
+        d_v = float(src_cfg.fitness_params.desired_speed)
+    except (CpgevoError, KeyError, TypeError, ValueError):
+        return  # a note only: the seeding itself reports what matters
+    if d_v > 0 and err >= STANDING_SPEED_ERROR * d_v:
+        log(
+            f"note: --init-from {src}: its best barely walks in the plane "
+            f"(mean |d_v - speed| {err:.3f} of d_v {d_v:g} m/s); from the one "
+            "such gait tried (quick, planar seed 2) 10 of 10 3-D stages stood, "
+            'fell or walked backwards (docs/results.md, "Gaits that keep walking"): '
+            "consider another planar --seed"
+        )
 
 
 def evolve(
