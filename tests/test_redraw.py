@@ -141,6 +141,82 @@ def test_resumed_redrawn_run_equals_uninterrupted(tmp_path, redrawn):
     ).read_text()
 
 
+def restarting(below: float):
+    cfg = tiny()
+    ev = {**cfg.evolution.__dict__, "strategy": "cma_es", "restart_below": below,
+          "restart_after": 2}  # fmt: skip
+    # d_v 2 m/s: every 0.3 s walk is slower than restart_below = 1 of it.
+    fp = dataclasses.replace(cfg.fitness_params, desired_speed=2.0)
+    return dataclasses.replace(
+        cfg, evolution=config.EvolutionConfig(**ev), fitness_params=fp
+    )
+
+
+@pytest.fixture(scope="module")
+def restarted(tmp_path_factory):
+    """A tiny cma_es run that restarts at every block (its 0.3 s walks are
+    slower than d_v = 2 m/s), one that never does, and what the first logged."""
+    d = tmp_path_factory.mktemp("restart")
+    lines = []
+    evolution.evolve(restarting(1.0), d / "on", progress=False, log=lines.append)
+    evolution.evolve(restarting(0.0), d / "off", **quiet())
+    return d / "on", d / "off", lines
+
+
+def test_a_strategy_restarts_at_each_block_whose_best_stands(restarted):
+    """With restart_below the run restarts at generations 2 and 4 (the block
+    starts) and says so; up to the first block it is the run without
+    restarts, line for line, and after it another run."""
+    on, off, lines = restarted
+    notes = [s for s in lines if "the strategy restarts" in s]
+    assert [s.split("generation ")[1].split(":")[0] for s in notes] == ["2", "4"]
+    assert "at the run's start with sigma 0.2" in notes[0] and "\n" not in notes[0]
+    a = (on / "metrics.jsonl").read_text().splitlines()
+    b = (off / "metrics.jsonl").read_text().splitlines()
+    assert a[:3] == b[:3] and a[3:] != b[3:]
+    std_on = checkpoint.restore(on / "checkpoints")[1]["es.std"]
+    std_off = checkpoint.restore(off / "checkpoints")[1]["es.std"]
+    assert float(std_on) != pytest.approx(float(std_off))
+
+
+def test_a_restart_waits_restart_after_generations():
+    """The restart test: slower than restart_below of d_v or fallen from
+    every start, and the strategy run at least restart_after generations
+    since it (re)started."""
+    cfg = restarting(0.5)  # restart_after 2
+    names = cfg.term_names
+    terms = np.zeros((3, 6, len(names)), np.float32)
+    terms[:, 0, names.index("forward_speed")] = [0.9, 1.1, 1.1]  # d_v 2
+    terms[:, 0, names.index("upright_fraction")] = [1.0, 0.5, 0.0]  # 3rd falls
+    for counter, want in ((1, [False] * 3), (2, [True, False, True]),
+                          (9, [True, False, True])):  # fmt: skip
+        got = evolution._stands(terms, np.float32(2.0), np.int32(counter), cfg)
+        assert list(got) == want
+
+
+def test_a_resumed_restarting_run_equals_uninterrupted(tmp_path, restarted):
+    """Stopped at a block start (before its restart) and resumed: the same
+    restarts, the same states and metrics."""
+    part = tmp_path / "part"
+    evolution.evolve(restarting(1.0), part, until=2, **quiet())
+    evolution.resume(part, until=4, **quiet())
+    assert evolution.resume(part, **quiet()).status == "finished"
+    a = checkpoint.restore(restarted[0] / "checkpoints")[1]
+    b = checkpoint.restore(part / "checkpoints")[1]
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+    assert (restarted[0] / "metrics.jsonl").read_text() == (
+        part / "metrics.jsonl"
+    ).read_text()
+
+
+def test_restarts_need_fresh_draws():
+    with pytest.raises(ConfigError, match="set physics.redraw_every > 0") as e:
+        config.from_dict({"preset": "cma3d", "evolution": {"restart_below": 0.3},
+                          "physics": {"redraw_every": 0}})  # fmt: skip
+    assert "\n" not in str(e.value)
+
+
 def test_redrawn_sweep_runs(tmp_path):
     sweep = config.sweep_from_dict(
         tiny(hall_of_fame=2),

@@ -89,6 +89,50 @@ def test_init_starts_the_mean_at_the_best_with_sigma(searched):
     assert float(s0.fitness[0]) == float(jnp.min(s0.fitness))
 
 
+def test_a_restart_starts_afresh_at_the_archive_best(searched):
+    """``restart``: the archive and fitness kept, the strategy's mean at the
+    archive's best with the restart's step size, the key advanced; the next
+    candidates are the fresh strategy's, not the old one's."""
+    name, _, final, *_ = searched
+    if name == "open_es":  # its step size is constant (restarts refuse it)
+        return
+    cfg = strategy.ESConfig(name, LAMBDA, 0.1)
+    r = strategy.restart(final, cfg, 0.3, LOW, HIGH)
+    np.testing.assert_array_equal(r.genes, final.genes)
+    np.testing.assert_array_equal(r.fitness, final.fitness)
+    keys = (jax.random.key_data(k) for k in (r.key, final.key))
+    assert not np.array_equal(*keys)
+    z_best = (final.genes[0] - LOW) / (HIGH - LOW)
+    np.testing.assert_allclose(r.es["mean"], z_best, rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(r.es["std"], 0.3)
+    assert set(r.es) == set(final.es)
+    z_old = strategy.ask(final, cfg, LOW, HIGH)[1]
+    z_new = strategy.ask(r, cfg, LOW, HIGH)[1]
+    spread = lambda z: float(jnp.mean(jnp.std(z - z_best[None], axis=0)))  # noqa: E731
+    assert spread(z_new) > 1.5 * spread(z_old)
+
+
+def test_a_restart_from_the_start_begins_at_the_initial_mean():
+    """With ``origin`` the initial mean is kept through ask and tell (and in
+    the checkpoint layout), and a restart begins there, not at the best."""
+    cfg = strategy.ESConfig("cma_es", LAMBDA, 0.1, origin=True)
+    genes = jax.random.uniform(jax.random.key(0), (N, G), minval=LOW, maxval=HIGH)
+    fit, terms = sphere(genes)
+    s = strategy.init(jax.random.key(1), genes, fit, terms, cfg, LOW, HIGH)
+    z0 = np.asarray(s.es["origin"])
+    for _ in range(3):
+        children, z, s = strategy.ask(s, cfg, LOW, HIGH)
+        s = strategy.tell(s, cfg, children, z, *sphere(children))
+    np.testing.assert_array_equal(s.es["origin"], z0)
+    assert not np.allclose(s.es["mean"], z0)
+    r = strategy.restart(s, cfg, 0.25, LOW, HIGH)
+    np.testing.assert_array_equal(r.es["mean"], z0)
+    np.testing.assert_allclose(r.es["std"], 0.25)
+    assert int(r.es["generation_counter"]) == 0
+    assert "es.origin" in strategy.spec(cfg, G)
+    assert "es.origin" not in strategy.spec(strategy.ESConfig("cma_es", LAMBDA), G)
+
+
 def small_planar(**evolution):
     """A tiny planar run of the real walker (T = 40 + 10 steps)."""
     return config.from_dict(
@@ -199,6 +243,13 @@ def test_a_sweep_with_a_strategy_resumes_and_matches_its_single_runs(tmp_path):
         ({"strategy": "cma_es", "children": 1}, "children must be >= 2 with"),
         ({"strategy": "open_es", "children": 5}, "must be even with strategy"),
         ({"strategy": 3}, "evolution.strategy: expected a string"),
+        ({"strategy": "cma_es", "restart_below": 1.5}, "restart_below must be in"),
+        ({"strategy": "cma_es", "restart_sigma": 0}, "restart_sigma must be a"),
+        ({"restart_below": 0.3}, "restart_below needs a strategy whose step"),
+        ({"strategy": "open_es", "restart_below": 0.3}, "not 'open_es'"),
+        ({"strategy": "cma_es", "children": 4, "restart_below": 0.3}, "is for 3-D"),
+        ({"restart_after": 0}, "restart_after must be an integer >= 1"),
+        ({"restart_from": "begin"}, "restart_from: unknown 'begin'"),
     ],
 )
 def test_bad_strategy_settings_are_one_line(evolution_values, match):
@@ -228,7 +279,8 @@ def test_an_old_config_json_without_the_fields_still_resumes(tmp_path):
     d = tmp_path / "old"
     run(tiny(), d, until=10)
     record = json.loads((d / "config.json").read_text())
-    for key in ("strategy", "sigma"):
+    for key in ("strategy", "sigma", "restart_below", "restart_sigma",
+                "restart_after", "restart_from"):  # fmt: skip
         del record["config"]["evolution"][key]
     (d / "config.json").write_text(json.dumps(record))
     assert config.from_dict(record["config"]) == tiny()

@@ -84,6 +84,20 @@ class EvolutionConfig:
         sigma: a strategy's initial step size, in units of each gene's range
             (the search runs in genes normalised to [0, 1]); > 0. Not used by
             the SSGA.
+        restart_below: a strategy's restarts (beyond the paper; 0, the
+            default, for none): at the start of each block of fresh draws
+            (``[physics] redraw_every``) a run whose best walks slower than
+            this fraction of ``fitness_params.desired_speed`` on its draw,
+            ``restart_after`` generations or more since the strategy began,
+            starts the strategy afresh with step size ``restart_sigma``; the
+            archive stays (docs/evolution.md, "Restarts"). In [0, 1]; needs
+            a 3-D run with fresh draws and a strategy whose step size adapts
+            (not ``open_es``).
+        restart_sigma: the step size a restart begins with (> 0).
+        restart_after: generations of the strategy (since the run's start
+            or its last restart) before it may restart (>= 1).
+        restart_from: where a restart begins: ``"start"`` the run's initial
+            mean (its seed's best), ``"best"`` the archive's best.
     """
 
     population: int = 5000
@@ -97,6 +111,10 @@ class EvolutionConfig:
     speculative_batch: int = 16
     strategy: str = "ssga"
     sigma: float = 0.1
+    restart_below: float = 0.0
+    restart_sigma: float = 0.2
+    restart_after: int = 10
+    restart_from: str = "start"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -513,12 +531,22 @@ def validate(cfg: RunConfig) -> RunConfig:
     _validate_oscillator(cfg.oscillator)  # FitnessConfig checks itself when built
     _validate_clearance(cfg.fitness)
     ph = cfg.physics
+    _check(
+        not ev.restart_below or (ph is not None and ph.three_d),
+        "evolution.restart_below is for 3-D runs (physics.kind = '3d'), whose "
+        "best's forward speed it reads",
+    )
     if ph is not None and ph.three_d:
         from cpgevo.body import fitness3d
 
         # The physics options (the model's own where the run sets none) must
         # fit the control cycle: one line now, not inside the first walk.
         fitness3d.env_config(cfg.fitness).resolved()
+        _check(
+            not ev.restart_below or ph.redraw_every > 0,
+            "evolution.restart_below restarts at the blocks of fresh draws: set "
+            "physics.redraw_every > 0",
+        )
         warmup = cfg.fitness.warmup_steps
         _check(
             ph.n_steps > warmup,
@@ -543,6 +571,32 @@ def _validate_strategy(ev: EvolutionConfig) -> None:
     _check(
         isinstance(ev.sigma, int | float) and math.isfinite(ev.sigma) and ev.sigma > 0,
         f"evolution.sigma must be a finite number > 0, got {ev.sigma!r}",
+    )
+    _check(
+        isinstance(ev.restart_below, int | float) and 0 <= ev.restart_below <= 1,
+        f"evolution.restart_below must be in [0, 1], got {ev.restart_below!r}",
+    )
+    _check(
+        isinstance(ev.restart_sigma, int | float)
+        and math.isfinite(ev.restart_sigma)
+        and ev.restart_sigma > 0,
+        f"evolution.restart_sigma must be a finite number > 0, "
+        f"got {ev.restart_sigma!r}",
+    )
+    _check(
+        isinstance(ev.restart_after, int) and ev.restart_after >= 1,
+        f"evolution.restart_after must be an integer >= 1, got {ev.restart_after!r}",
+    )
+    froms = ("start", "best")
+    _check(
+        ev.restart_from in froms,
+        f"evolution.restart_from: unknown {ev.restart_from!r}"
+        f"{_suggest(ev.restart_from, froms)}; choose one of {', '.join(froms)}",
+    )
+    _check(
+        not ev.restart_below or ev.strategy not in ("ssga", "open_es"),
+        f"evolution.restart_below needs a strategy whose step size adapts "
+        f"(cma_es, sep_cma_es, snes), not {ev.strategy!r}",
     )
     if ev.strategy == "ssga":
         return

@@ -345,6 +345,20 @@ def _chunk_plan(cfg: config.RunConfig, gen: int, stop: int) -> tuple[int, int, b
     return min(stop, (gen // r + 1) * r), gen // r, gen > 0 and gen % r == 0
 
 
+def _stands(terms, desired_speed, counter, cfg: config.RunConfig):
+    """Whether the strategy restarts at this block of fresh draws
+    (``[evolution] restart_below``): the archive's best (row 0 of
+    ``terms[..., N, T]``) does not walk (it is slower than ``restart_below``
+    of d_v, or it falls from every start), and the strategy has run
+    ``restart_after`` generations or more (its ``generation_counter``).
+    numpy or jnp."""
+    ev, names = cfg.evolution, cfg.term_names
+    v = terms[..., 0, names.index("forward_speed")]
+    falls = terms[..., 0, names.index("upright_fraction")] == 0
+    slow = (v < ev.restart_below * desired_speed) | falls
+    return slow & (counter >= ev.restart_after)
+
+
 @functools.lru_cache(maxsize=16)
 def _chunk_fn(cfg: config.RunConfig, evaluator: Evaluator, batched: bool):
     """``chunk(state, fparams, stop, draw, fresh, last) -> (state,
@@ -373,6 +387,8 @@ def _chunk_fn(cfg: config.RunConfig, evaluator: Evaluator, batched: bool):
     mesh = _chunk_mesh(cfg, batched)
     width, length = _speculative_width(cfg, batched), cfg.run.chunk
     redraw, hall = _redraw_every(cfg), cfg.hall_size
+    es_cfg, ev = strategy.from_evolution(cfg.evolution), cfg.evolution
+    restart_below, sigma = ev.restart_below, ev.restart_sigma
 
     def record(rs: RunState, ga: ssga.SSGAState, m: dict):
         """The generation just done: its snapshots and its metrics line."""
@@ -425,6 +441,14 @@ def _chunk_fn(cfg: config.RunConfig, evaluator: Evaluator, batched: bool):
                                           hof_n=n)  # fmt: skip
 
         evaluate = on(draw)
+        if restart_below:  # a strategy's restart, decided on the last draw
+            counter = rs.ga.es["generation_counter"]
+            stands = _stands(rs.ga.terms, fparams.desired_speed, counter, cfg)
+
+            def restarted(rs):
+                return rs.replace(ga=strategy.restart(rs.ga, es_cfg, sigma, low, high))
+
+            rs = jax.lax.cond(fresh & stands, restarted, lambda rs: rs, rs)
         if redraw:  # a new block: every genome walked again on its draw
 
             def again(rs):
@@ -1174,6 +1198,8 @@ def _loop(
         # The chunk that ends the run (it does run.chunk generations or up
         # to ``stop``, whichever comes first) closes the hall of fame.
         last = min(stop, gen + cfg.run.chunk) >= total
+        if fresh and cfg.evolution.restart_below:
+            _note_restarts(tree, fparams, cfg, members, gen, log)
         rs, metrics = chunk(rs, fparams, jnp.int32(stop), jnp.int32(draw),
                             jnp.bool_(fresh), jnp.bool_(last))  # fmt: skip
         metrics = jax.tree.map(sharding.to_host, metrics)
@@ -1220,6 +1246,26 @@ def _loop(
         )
     log(message)
     return RunResult(run_dir, status, gen, best_out, exit_code, message)
+
+
+def _note_restarts(tree, fparams, cfg: config.RunConfig, members, gen: int, log):
+    """One line per run whose strategy restarts at generation ``gen`` (the
+    chunk decides it from the same state, :func:`_stands`)."""
+    d_v = np.asarray(sharding.to_host(fparams.desired_speed))
+    counter = np.asarray(tree["es.generation_counter"])
+    stands = np.atleast_1d(_stands(np.asarray(tree["terms"]), d_v, counter, cfg))
+    speed = np.atleast_1d(
+        np.asarray(tree["terms"])[..., 0, cfg.term_names.index("forward_speed")]
+    )
+    where = {"start": "the run's start", "best": "the best"}[cfg.evolution.restart_from]
+    for i in np.flatnonzero(stands):
+        name = f" {members[i].name}" if len(members) > 1 else ""
+        log(
+            f"cpgevo{name}: generation {gen}: the best does not walk "
+            f"({speed[i]:.3f} m/s, < {cfg.evolution.restart_below:g} d_v, or it "
+            f"falls from every start); the strategy restarts at {where} with "
+            f"sigma {cfg.evolution.restart_sigma:g}"
+        )
 
 
 def _progress_bar(total: int, start: int) -> tqdm:

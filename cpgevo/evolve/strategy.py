@@ -69,11 +69,14 @@ class ESConfig:
         population_size: lambda, candidates per generation (``children``).
         sigma: the initial step size in normalised gene units (the search box
             is [0, 1] on every gene); Open_ES keeps it constant.
+        origin: keep the initial mean as ``es["origin"]`` (checkpointed as
+            ``es.origin``) for restarts that begin there (:func:`restart`).
     """
 
     name: str
     population_size: int
     sigma: float = 0.1
+    origin: bool = False
 
 
 def from_evolution(ev) -> ESConfig | None:
@@ -81,7 +84,8 @@ def from_evolution(ev) -> ESConfig | None:
     ``strategy``, ``children``, ``sigma``), None for the SSGA."""
     if ev.strategy == "ssga":
         return None
-    return ESConfig(ev.strategy, ev.children, ev.sigma)
+    origin = bool(ev.restart_below) and ev.restart_from == "start"
+    return ESConfig(ev.strategy, ev.children, ev.sigma, origin)
 
 
 @jax.tree_util.register_dataclass
@@ -196,11 +200,19 @@ def _unflat(es: dict[str, jax.Array], config: ESConfig, n_genes: int):
 def spec(config: ESConfig, n_genes: int, lead=()) -> dict[str, list]:
     """``{"es.<name>": [shape, dtype.str]}`` of the checkpointed evosax state,
     with ``lead`` (``[S]`` in a sweep) before each shape (``runfolder.state_spec``)."""
-    shapes = _template(config, n_genes)[2]
+    shapes = dict(_template(config, n_genes)[2])
+    if config.origin:
+        shapes["origin"] = jax.ShapeDtypeStruct((n_genes,), jnp.float32)
     return {
         f"es.{k}": [list(lead) + list(s.shape), np.dtype(s.dtype).str]
         for k, s in shapes.items()
     }
+
+
+def _kept(old: dict[str, jax.Array], es) -> dict[str, jax.Array]:
+    """The flat evosax state ``es`` with ``old``'s own entries (``origin``)."""
+    flat = _flat(es)
+    return {**{k: v for k, v in old.items() if k not in flat}, **flat}
 
 
 def tree(state: ESState) -> dict[str, jax.Array]:
@@ -268,13 +280,16 @@ def init(
     mean = jnp.clip((genes[0] - low) / _span(low, high), 0.0, 1.0)
     with _evosax():
         es = algo.init(key_init, mean, _params(algo, config))
+    flat = _flat(es)
+    if config.origin:
+        flat["origin"] = _canonical(mean)
     return ESState(
         genes=genes,
         fitness=fitness,
         terms=terms,
         generation=jnp.zeros((), jnp.int32),
         key=key,
-        es=_flat(es),
+        es=flat,
     )
 
 
@@ -296,7 +311,7 @@ def ask(
         z, es = algo.ask(key_ask, es, _params(algo, config))
     z = jnp.clip(z, 0.0, 1.0)
     genes = ssga.clip(low[None, :] + z * _span(low, high)[None, :], low, high)
-    return genes, z, state.replace(key=key, es=_flat(es))
+    return genes, z, state.replace(key=key, es=_kept(state.es, es))
 
 
 def tell(
@@ -329,8 +344,29 @@ def tell(
         terms=terms,
         generation=state.generation + 1,
         key=key,
-        es=_flat(es),
+        es=_kept(state.es, es),
     )
+
+
+def restart(
+    state: ESState, config: ESConfig, sigma: float, low: jax.Array, high: jax.Array
+) -> ESState:
+    """The strategy started afresh, as :func:`init` starts it, with step size
+    ``sigma`` (normalised units): at the run's initial mean when the config
+    keeps it (``config.origin``), else at the archive's best; the archive is
+    kept, and the key advanced once (beyond the paper: ``[evolution]
+    restart_below``, docs/evolution.md "Restarts")."""
+    n_genes = state.genes.shape[1]
+    key, key_init = jax.random.split(state.key)
+    fresh = dataclasses.replace(config, sigma=sigma)
+    algo = _algorithm(fresh, n_genes)
+    if config.origin:
+        mean = state.es["origin"]
+    else:
+        mean = jnp.clip((state.genes[0] - low) / _span(low, high), 0.0, 1.0)
+    with _evosax():
+        es = algo.init(key_init, mean, _params(algo, fresh))
+    return state.replace(key=key, es=_kept(state.es, es))
 
 
 def generation(
