@@ -1252,11 +1252,10 @@ def _note_restarts(tree, fparams, cfg: config.RunConfig, members, gen: int, log)
     """One line per run whose strategy restarts at generation ``gen`` (the
     chunk decides it from the same state, :func:`_stands`)."""
     d_v = np.asarray(sharding.to_host(fparams.desired_speed))
+    terms = np.asarray(tree["terms"])
     counter = np.asarray(tree["es.generation_counter"])
-    stands = np.atleast_1d(_stands(np.asarray(tree["terms"]), d_v, counter, cfg))
-    speed = np.atleast_1d(
-        np.asarray(tree["terms"])[..., 0, cfg.term_names.index("forward_speed")]
-    )
+    stands = np.atleast_1d(_stands(terms, d_v, counter, cfg))
+    speed = np.atleast_1d(terms[..., 0, cfg.term_names.index("forward_speed")])
     where = {"start": "the run's start", "best": "the best"}[cfg.evolution.restart_from]
     for i in np.flatnonzero(stands):
         name = f" {members[i].name}" if len(members) > 1 else ""

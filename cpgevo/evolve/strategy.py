@@ -234,6 +234,19 @@ def _span(low, high) -> jax.Array:
     return jnp.where(span > 0, span, 1.0)  # a fixed gene: z = 0
 
 
+def _normalised(genes: jax.Array, low, high) -> jax.Array:
+    """A genome in the search's coordinates, kept in ``[0, 1]``."""
+    return jnp.clip((genes - low) / _span(low, high), 0.0, 1.0)
+
+
+def _started(key, mean, config: ESConfig, n_genes: int) -> dict[str, jax.Array]:
+    """The flat evosax state of a strategy begun at ``mean`` (normalised) with
+    step size ``config.sigma``: :func:`init`'s and :func:`restart`'s."""
+    algo = _algorithm(config, n_genes)
+    with _evosax():
+        return _flat(algo.init(key, mean, _params(algo, config)))
+
+
 def _no_nan(fitness: jax.Array, genes: jax.Array) -> jax.Array:
     """NaN fitness, or that of a genome with a non-finite gene, as +inf (the
     SSGA's rule)."""
@@ -276,11 +289,8 @@ def init(
         genes, fitness, jnp.asarray(terms, jnp.float32), n
     )
     key, key_init = jax.random.split(key)
-    algo = _algorithm(config, n_genes)
-    mean = jnp.clip((genes[0] - low) / _span(low, high), 0.0, 1.0)
-    with _evosax():
-        es = algo.init(key_init, mean, _params(algo, config))
-    flat = _flat(es)
+    mean = _normalised(genes[0], low, high)
+    flat = _started(key_init, mean, config, n_genes)
     if config.origin:
         flat["origin"] = _canonical(mean)
     return ESState(
@@ -356,17 +366,14 @@ def restart(
     keeps it (``config.origin``), else at the archive's best; the archive is
     kept, and the key advanced once (beyond the paper: ``[evolution]
     restart_below``, docs/evolution.md "Restarts")."""
-    n_genes = state.genes.shape[1]
     key, key_init = jax.random.split(state.key)
-    fresh = dataclasses.replace(config, sigma=sigma)
-    algo = _algorithm(fresh, n_genes)
     if config.origin:
         mean = state.es["origin"]
     else:
-        mean = jnp.clip((state.genes[0] - low) / _span(low, high), 0.0, 1.0)
-    with _evosax():
-        es = algo.init(key_init, mean, _params(algo, fresh))
-    return state.replace(key=key, es=_kept(state.es, es))
+        mean = _normalised(state.genes[0], low, high)
+    fresh = dataclasses.replace(config, sigma=sigma)
+    started = _started(key_init, mean, fresh, state.genes.shape[1])
+    return state.replace(key=key, es={**state.es, **started})
 
 
 def generation(
