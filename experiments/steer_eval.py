@@ -110,6 +110,18 @@ def main(argv=None) -> int:
         "the fixed gait, for comparison",
     )
     p.add_argument(
+        "--prior",
+        action="store_true",
+        help="RUN's gait with the hand-set command gains (command.GENE_START, "
+        "any 3-D run): steering without a steering run",
+    )
+    p.add_argument(
+        "--v-ref",
+        type=float,
+        help="m/s: the neutral speed command (default: the run's "
+        "command_v_ref, 0.1): a gait evolved at another d_v steers about it",
+    )
+    p.add_argument(
         "--open-loop",
         action="store_true",
         help="send the commands as they are (no heading or speed loop)",
@@ -149,7 +161,7 @@ def _run(a) -> int:
         "speed_give_up": not a.no_give_up,
     }
     t0 = time.perf_counter()
-    gait = steer_run.load(a.run, fixed=a.fixed)
+    gait = steer_run.load(a.run, fixed=a.fixed, prior=a.prior, v_ref=a.v_ref)
     out = Path(a.out or a.run)
     out.mkdir(parents=True, exist_ok=True)
     rows = []
@@ -187,6 +199,8 @@ def _run(a) -> int:
         "starts": a.starts,
         "seed": a.seed,
         "push_Ns": a.push,
+        "gains": dict(zip(steer_run.GENE_NAMES, map(float, gait.K), strict=True)),
+        "v_ref": gait.physics.command_v_ref,
         "loops": track,
         "rows": rows,
         "square": square,

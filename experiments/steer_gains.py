@@ -25,6 +25,16 @@ folder ``cpgevo steer`` and ``steer_eval.py`` read: the run's config.json
 and its best.json with the chosen gains (``tuned`` says from where and
 how; the evolution's snapshots dropped). Nothing is written when no pair
 keeps enough robots up.
+
+With ``--prior`` RUN is any 3-D run (a steering run or not) and the turn
+gains are the hand-set ``command.GENE_START``'s; ``--v-ref V`` walks the
+gait about the neutral speed V (a gait evolved at d_v = V). The folder
+written is then a steering run's as ``cpgevo steer`` reads it: config.json
+with ``commands`` on and ``command_v_ref``, best.json with the gains after
+the gait's genes.
+
+    python experiments/steer_gains.py runs/fast --prior --v-ref 0.2 \
+        --stride 0,1,2 --rate 3,4,5 --out runs/fast_tuned
 """
 
 from __future__ import annotations
@@ -33,7 +43,6 @@ import argparse
 import dataclasses
 import itertools
 import json
-import shutil
 import sys
 import time
 from pathlib import Path
@@ -112,6 +121,14 @@ def main(argv=None) -> int:
     p.add_argument(
         "--rate", type=_floats, default=RATE, help="rate_per_speed values, a,b,c"
     )
+    p.add_argument(
+        "--prior",
+        action="store_true",
+        help="RUN is any 3-D run: the turn gains are command.GENE_START's",
+    )
+    p.add_argument(
+        "--v-ref", type=float, help="m/s: the neutral speed command (steer_eval.py)"
+    )
     a = p.parse_args(argv)
     try:
         return _run(a)
@@ -133,7 +150,7 @@ def _run(a) -> int:
     for name, vals, i in (("--stride", a.stride, 0), ("--rate", a.rate, 1)):
         if not all(np.isfinite(x) and low[i] <= x <= high[i] for x in vals):
             raise ConfigError(f"{name} values must be in [{low[i]:g}, {high[i]:g}]")
-    gait = steer_run.load(a.run)
+    gait = steer_run.load(a.run, prior=a.prior, v_ref=a.v_ref)
     rows = []
     for k0, k1 in itertools.product(a.stride, a.rate):
         K = [k0, k1, float(gait.K[2]), float(gait.K[3])]
@@ -158,10 +175,24 @@ def _run(a) -> int:
     best = max(ok, key=lambda r: (_total(r), sum(r["stay_up"]), [-x for x in r["K"]]))
     rec["chosen"] = best["K"]
     out.mkdir(parents=True, exist_ok=True)
-    shutil.copy2(Path(a.run) / runfolder.CONFIG_FILE, out / runfolder.CONFIG_FILE)
+    record = runfolder.read_record(Path(a.run))
+    physics = record["config"].setdefault("physics", {})
+    had_gains = bool(physics.get("commands"))
+    physics["commands"] = True
+    physics["command_v_ref"] = gait.physics.command_v_ref
+    runfolder.write_json(out / runfolder.CONFIG_FILE, record)
     data = json.loads(runfolder.best_file(a.run).read_text())
-    data["genes"][-command.N_GENES :] = best["K"]
-    data["commands"].update(zip(command.GENE_NAMES, best["K"], strict=True))
+    if had_gains:
+        data["genes"][-command.N_GENES :] = best["K"]
+    else:
+        data["genes"] = list(data["genes"]) + best["K"]
+        data["command_genes"] = command.N_GENES
+    data["commands"] = {
+        **dict(zip(command.GENE_NAMES, best["K"], strict=True)),
+        "v_ref": gait.physics.command_v_ref,
+        "speed_range": list(gait.physics.speed_range),
+        "turn_range": list(gait.physics.turn_range),
+    }
     data.pop("snapshots", None)
     data["tuned"] = {
         "from": str(a.run),
@@ -169,6 +200,8 @@ def _run(a) -> int:
         "starts": a.starts,
         "seed": a.seed,
         "grid": {"stride_per_speed": a.stride, "rate_per_speed": a.rate},
+        "prior": a.prior,
+        "v_ref": gait.physics.command_v_ref,
     }
     (out / runfolder.BEST_FILE).write_text(json.dumps(data, indent=1) + "\n")
     rec["wall_s"] = time.perf_counter() - t0

@@ -2,6 +2,7 @@
 gains (cpgevo.cpg.command), the 3-D side (cpgevo.body.steer) and
 ``cpgevo steer`` (cpgevo.analysis.steer_run)."""
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -13,6 +14,7 @@ import pytest
 from cpgevo import cli
 from cpgevo.body import fitness3d, humanoid, steer, walk3d
 from cpgevo.body.physics import PhysicsConfig
+from cpgevo.body.physics import term_names as physics_terms
 from cpgevo.cpg import command, gait, genome, oscillator
 from cpgevo.cpg.controller import Controller
 from cpgevo.errors import ConfigError, InputFileError
@@ -64,13 +66,16 @@ def steer_run_dir(tmp_path_factory):
 # -- the controller ---------------------------------------------------------------
 
 
-def test_neutral_commands_are_the_gait_bit_for_bit(walking_genes):
-    """With (v_ref, 0) any gains give Controller.step's targets and states."""
+@pytest.mark.parametrize("v_ref", [command.V_REF, 0.2])
+def test_neutral_commands_are_the_gait_bit_for_bit(walking_genes, v_ref):
+    """With (v_ref, 0) any gains give Controller.step's targets and states,
+    whatever the neutral speed ``v_ref``."""
     W, mu = genome.decode(jnp.asarray(walking_genes))
     legs = Controller()
     K = jnp.asarray([7.0, 3.0, -1.5, 4.0], jnp.float32)
+    neutral = jnp.asarray([v_ref, 0.0], jnp.float32)
     step = jax.jit(lambda s: legs.step(W, mu, s))
-    cstep = jax.jit(lambda s: command.step(legs, W, mu, K, s, NEUTRAL))
+    cstep = jax.jit(lambda s: command.step(legs, W, mu, K, s, neutral, v_ref))
     a = b = oscillator.default_state()
     for _ in range(300):
         a, _, qa = step(a)
@@ -91,6 +96,25 @@ def test_neutral_schedules_give_the_gaits_targets(walking_genes):
     want = legs.rollout_genes(jnp.asarray(genes), 120)
     for k in range(3):
         assert np.array_equal(np.asarray(got[:, k]), np.asarray(want))
+    # About another neutral speed: its own neutral command is the gait.
+    fast = jnp.broadcast_to(jnp.asarray([0.2, 0.0], jnp.float32), (1, 120, 2))
+    got = steer.rollout_genes(legs, jnp.asarray(np.hstack([genes, K])), fast, 0.2)
+    assert np.array_equal(np.asarray(got[:, 0]), np.asarray(want))
+    slow = steer.rollout_genes(legs, jnp.asarray(np.hstack([genes, K])), fast, 0.1)
+    assert not np.array_equal(np.asarray(slow[0, 0]), np.asarray(want[0]))
+
+
+def test_the_neutral_speed_moves_the_command_factors():
+    """dv is the command less v_ref: the pace and stride of a command about
+    v_ref = 0.2 are those of the same offset about the default 0.1."""
+    K = jnp.asarray([2.0, 3.0, 0.5, 1.0], jnp.float32)
+    r, st, tu = command.factors(K, jnp.asarray([0.15, 0.1], jnp.float32), 0.2)
+    assert float(r) == pytest.approx(1 - 3.0 * 0.05, rel=1e-6)
+    assert float(st) == pytest.approx(1 - 2.0 * 0.05, rel=1e-6)
+    assert float(tu) == pytest.approx(0.05, rel=1e-6)
+    r0, st0, _ = command.factors(K, jnp.asarray([0.05, 0.1], jnp.float32))
+    assert float(r) == pytest.approx(float(r0), rel=1e-5)
+    assert float(st) == pytest.approx(float(st0), rel=1e-5)
 
 
 def test_a_command_changes_the_cycle_as_documented(walking_genes):
@@ -161,6 +185,11 @@ def test_schedules_start_neutral_and_stay_in_range():
     assert np.array_equal(s, steer.schedules(ph, 0))
     assert not np.array_equal(s, steer.schedules(ph, 0, draw=1))
     assert not np.array_equal(s, steer.schedules(ph, 1))
+    fast = PhysicsConfig(kind="3d", seconds=8.0, starts=4, commands=True,
+                         command_v_ref=0.15)  # fmt: skip
+    f = steer.schedules(fast, 0)
+    assert np.allclose(f[:, :200], [0.15, 0.0])
+    assert np.array_equal(f[:, 200:], s[:, 200:])  # the same draws after it
 
 
 def test_measure_on_an_arc():
@@ -208,8 +237,39 @@ def test_physics_commands_are_validated():
     with pytest.raises(ConfigError, match="command_settle must leave"):
         PhysicsConfig(kind="3d", seconds=2.0, commands=True, command_settle=0.9)
     PhysicsConfig(kind="3d", seconds=2.0, command_settle=0.9)  # no commands: fine
+    assert PhysicsConfig().command_v_ref == command.V_REF
+    for bad in (0.0, -0.1, 1.5, float("nan"), True, "0.1"):
+        with pytest.raises(ConfigError, match="command_v_ref must be a speed"):
+            PhysicsConfig(kind="3d", command_v_ref=bad)
+    with pytest.raises(ConfigError, match=r"command_v_ref \(0.3 m/s\) must lie in"):
+        PhysicsConfig(kind="3d", commands=True, command_v_ref=0.3)
+    PhysicsConfig(kind="3d", command_v_ref=0.3)  # no commands: not a command
+    PhysicsConfig(kind="3d", commands=True, command_v_ref=0.2)  # the range's top
     with pytest.raises(ConfigError, match="was not evolved with commands"):
         steer.require_commands(PhysicsConfig(kind="3d"), "runs/x")
+
+
+@pytest.mark.parametrize("feedback", ["none", "roll:hip_roll:evolve"])
+def test_the_evaluator_walks_a_steering_run_about_its_neutral_speed(gait3d, feedback):
+    """One neutral segment: the walk is the gait's own whatever v_ref (open
+    and closed loop), so every walking term is the same and only the speed
+    error moves, by the 0.1 m/s between the two neutral speeds."""
+    fp, fc = fterms.default_params(), fterms.default_config()
+    osc = oscillator.default_params()
+    terms = []
+    for v_ref in (0.1, 0.2):
+        ph = PhysicsConfig(kind="3d", impl="c", seconds=1.0, starts=1,
+                           commands=True, command_segments=1, command_settle=0.2,
+                           command_v_ref=v_ref, feedback=feedback)  # fmt: skip
+        extra = [0.0] * ph.n_feedback_genes
+        genes = jnp.asarray([list(gait3d) + extra + list(command.GENE_START)],
+                            jnp.float32)  # fmt: skip
+        terms.append(np.asarray(fitness3d.evaluator(ph, 0)(genes, fp, fc, osc)[1][0]))
+    names = list(physics_terms(ph))
+    i = names.index("command_speed_error")
+    walking = [j for j, n in enumerate(names) if not n.startswith("command_")]
+    np.testing.assert_array_equal(terms[0][walking], terms[1][walking])
+    assert terms[1][i] - terms[0][i] == pytest.approx(0.1, abs=0.01)
 
 
 def test_a_positive_turn_command_turns_left_in_c(gait3d):
@@ -524,6 +584,40 @@ def test_steer_eval_tiny(steer_run_dir, tmp_path):
     assert not bad.exists()
 
 
+def test_prior_gains_and_another_neutral_speed(steer_run_dir, gait3d, tmp_path):
+    """``steer_run.load(prior=True, v_ref=V)``: the run's gait with the
+    hand-set gains about the neutral speed V; walked in C at the command
+    (V, 0) it is the fixed gait's walk bit for bit (the Steerer's cycles
+    use V); bad combinations are one line, before anything is written."""
+    import sys
+
+    from cpgevo.analysis import steer_run
+
+    g = steer_run.load(steer_run_dir, prior=True, v_ref=0.2)
+    assert np.array_equal(g.K, np.float32(command.GENE_START))
+    assert g.physics.command_v_ref == 0.2
+    with pytest.raises(ConfigError, match="exclude each other"):
+        steer_run.load(steer_run_dir, fixed=True, prior=True)
+    with pytest.raises(ConfigError, match="must lie in speed_range"):
+        steer_run.load(steer_run_dir, prior=True, v_ref=0.3)
+    ph = dataclasses.replace(g.physics, command_v_ref=0.2)
+    cfg = fterms.default_config()
+    walks = []
+    for K in (command.GENE_START, (0.0, 0.0, 0.0, 0.0)):
+        gait = steer_run.Gait(gait3d, np.float32(K), None, cfg, ph, "default")
+        plan = steer_run.Plan("fixed", speed=0.2, turn=0.0, track_turn=False,
+                              track_speed=False)  # fmt: skip
+        walks.append(steer_run.walk(gait, plan, 1.0, keep_qpos=False)["obs"])
+    assert np.array_equal(walks[0], walks[1])
+    sys.path.insert(0, str(Path(__file__).parents[1] / "experiments"))
+    import steer_eval
+
+    bad = tmp_path / "bad"
+    args = [str(steer_run_dir), "--prior", "--v-ref", "0.3", "--out", str(bad)]
+    assert steer_eval.main(args) == 2
+    assert not bad.exists()
+
+
 def test_steer_gains_tiny(steer_run_dir, tmp_path, capsys):
     """experiments/steer_gains.py on the tiny run: every pair is walked, the
     tuned folder is a run ``cpgevo steer`` reads with the chosen gains, the
@@ -552,3 +646,40 @@ def test_steer_gains_tiny(steer_run_dir, tmp_path, capsys):
     assert not bad.exists()
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 2 and "--rate values must be in [0, 5]" in err[0]
+
+
+def test_steer_gains_from_any_3d_run_with_prior_gains(steer_run_dir, tmp_path):
+    """``--prior --v-ref 0.2`` on a 3-D run without command gains: the folder
+    written is a steering run (commands on, the neutral speed 0.2, the
+    chosen speed gains and the hand-set turn gains after the gait's genes)
+    that ``steer_run.load`` reads as it was walked."""
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).parents[1] / "experiments"))
+    import steer_gains
+
+    from cpgevo.analysis import steer_run
+
+    src = tmp_path / "plain"  # the tiny run's gait as a run without commands
+    src.mkdir()
+    record = json.loads((steer_run_dir / "config.json").read_text())
+    record["config"]["physics"]["commands"] = False
+    (src / "config.json").write_text(json.dumps(record))
+    best = json.loads((steer_run_dir / "best.json").read_text())
+    best["genes"] = best["genes"][: -command.N_GENES]
+    for key in ("commands", "command_genes"):
+        best.pop(key, None)
+    (src / "best.json").write_text(json.dumps(best))
+    with pytest.raises(ConfigError, match="was not evolved with commands"):
+        steer_run.load(src)
+    out = tmp_path / "tuned"
+    args = [str(src), "--prior", "--v-ref", "0.2", "--starts", "1", "--seconds",
+            "1", "--stride", "1", "--rate", "4", "--out", str(out)]  # fmt: skip
+    assert steer_gains.main(args) == 0
+    gait = steer_run.load(out)
+    want = [1.0, 4.0, *command.GENE_START[2:]]
+    assert np.array_equal(gait.K, np.float32(want))
+    assert gait.physics.command_v_ref == 0.2 and gait.physics.commands
+    assert np.array_equal(gait.genes, np.float32(best["genes"]))
+    written = json.loads((out / "best.json").read_text())
+    assert written["commands"]["v_ref"] == 0.2 and written["tuned"]["prior"]

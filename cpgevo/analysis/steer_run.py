@@ -49,7 +49,7 @@ from pathlib import Path
 import numpy as np
 
 from cpgevo.body import fitness3d, humanoid, steer, walk3d
-from cpgevo.cpg.command import GENE_NAMES
+from cpgevo.cpg.command import GENE_NAMES, GENE_START
 from cpgevo.errors import ConfigError, CpgevoError, InputFileError, MissingPathError
 
 DT = walk3d.DT
@@ -183,14 +183,25 @@ class Gait:
 
 
 def load(
-    run_dir, model: str | None = None, joint_map: str | None = None, fixed: bool = False
+    run_dir,
+    model: str | None = None,
+    joint_map: str | None = None,
+    fixed: bool = False,
+    prior: bool = False,
+    v_ref: float | None = None,
 ) -> Gait:
     """The best of a finished steering run (``ConfigError`` in one line if it
     is not one). ``fixed``: any 3-D run's best with every command gain 0
-    (commands do nothing: the fixed gait, for comparison), checked against
-    the default command ranges."""
+    (commands do nothing: the fixed gait, for comparison); ``prior``: any
+    3-D run's best with the gains a steering run seeded from it starts at
+    (``command.GENE_START``: the hand-set gains, no steering evolution).
+    Both are checked against the default command ranges. ``v_ref``: the
+    neutral speed command in place of the run's ``command_v_ref`` (a gait
+    evolved at another d_v steers about its own speed)."""
     from cpgevo.evolve import artifacts, runfolder
 
+    if fixed and prior:
+        raise ConfigError("steer: fixed and prior gains exclude each other")
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
         raise MissingPathError(f"run folder not found: {run_dir}")
@@ -198,10 +209,12 @@ def load(
     if cfg.physics is None or not cfg.physics.three_d:
         raise ConfigError(f"{run_dir} is not a 3-D run: nothing to steer")
     physics = cfg.physics
-    if fixed and not physics.commands:
+    if (fixed or prior) and not physics.commands:
         physics = dataclasses.replace(physics, commands=True)
     else:
         steer.require_commands(physics, run_dir)
+    if v_ref is not None:
+        physics = dataclasses.replace(physics, command_v_ref=v_ref)  # checked
     best = runfolder.best_file(run_dir)
     if best is None:
         raise MissingPathError(f"{run_dir} has no best.json (not finished)")
@@ -209,6 +222,8 @@ def load(
     genes, fb, K = artifacts.split_genes(data["genes"], cfg.physics)
     if K is None or fixed:
         K = np.zeros(len(GENE_NAMES), np.float32)
+    if prior:
+        K = np.asarray(GENE_START, np.float32)
     fconfig = cfg.fitness
     if model is not None or joint_map is not None:
         fconfig = dataclasses.replace(
@@ -251,6 +266,7 @@ def walk(
     s = steer.Steerer(
         gait.genes, gait.K, gait.fb, cfg, qpos0, qvel0,
         None if disturbances is None else tuple(disturbances),
+        gait.physics.command_v_ref,
     )  # fmt: skip
     t_n = walk3d.n_steps(seconds)
     b = s.n
@@ -300,7 +316,8 @@ def walk(
                         )
                     cmd[i, 1] = steer.heading_command(target, yaw[i], plan.gain, w_max)
                     if plan.kind == "waypoints" and idx[i] >= len(pts):
-                        cmd[i] = (steer.command.V_REF, 0.0)  # done: walk on straight
+                        # done: walk on straight at the neutral command
+                        cmd[i] = (gait.physics.command_v_ref, 0.0)
         out = cmd.copy()
         if rate_plan and plan.track_turn and last is not None:
             out[:, 1], ref = steer.track_rate(cmd[:, 1], ref, yaw_u, plan.gain, w_max)

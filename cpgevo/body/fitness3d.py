@@ -299,7 +299,8 @@ def evaluator(physics: PhysicsConfig, seed: int):
                          else jnp.asarray(steer.schedules(physics, seed)))  # fmt: skip
             cmds = jnp.tile(per_start, (n, 1, 1))
             K = command.gains(genes)
-            steering = {"K": jnp.repeat(K, k, axis=0), "commands": cmds}
+            steering = {"K": jnp.repeat(K, k, axis=0), "commands": cmds,
+                        "v_ref": physics.command_v_ref}
         if fb.on:
             gait = genes[:, : genes.shape[1] - physics.n_command_genes]
             W, mu, G = feedback_genome(gait, fb, robot, fconfig.reading)
@@ -310,7 +311,8 @@ def evaluator(physics: PhysicsConfig, seed: int):
         else:
             legs = Controller(osc=osc, reading=fconfig.reading, feet=env.feet)
             if physics.commands:
-                targets = steer.rollout_genes(legs, genes, per_start)
+                targets = steer.rollout_genes(legs, genes, per_start,
+                                              physics.command_v_ref)
                 targets = targets.reshape((n * k, t, 12))
             else:
                 targets = legs.rollout_genes(genes, t)

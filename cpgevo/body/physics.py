@@ -113,9 +113,13 @@ class PhysicsConfig:
         speed_range, turn_range: ``[low, high]`` of the drawn speed (m/s) and
             yaw-rate (rad/s) commands.
         command_segments: segments of a walk, each with its own command (the
-            first is the neutral command, ``command.V_REF`` and no turn).
+            first is the neutral command, ``command_v_ref`` and no turn).
         command_settle: s at each segment's start not scored (the gait
             settles on its new command).
+        command_v_ref: the neutral speed command (m/s; 0.1, the paper's d_v,
+            by default): at it every command factor is 1, so the gait walks
+            as it was seeded; a gait evolved at another d_v steers about its
+            own (inside ``speed_range``).
         command_weight: weight of the tracking error (each of speed and yaw
             rate normalised by ``steer.SPEED_TOL``, ``steer.TURN_TOL`` and
             capped at ``steer.ERROR_CAP``; a segment the robot falls in
@@ -149,6 +153,7 @@ class PhysicsConfig:
     command_segments: int = 4
     command_settle: float = 1.0
     command_weight: float = 1.0
+    command_v_ref: float = 0.1
 
     def __post_init__(self):
         for name, aliases in (("kind", KIND_ALIASES), ("impl", IMPL_ALIASES)):
@@ -266,6 +271,19 @@ class PhysicsConfig:
         if not (np.isfinite(w) and w >= 0):
             raise ConfigError(
                 f"physics.command_weight must be finite and >= 0, got {w}"
+            )
+        v_ref = self.command_v_ref
+        if not (isinstance(v_ref, (int, float)) and not isinstance(v_ref, bool)
+                and np.isfinite(v_ref)
+                and 0 < v_ref <= 1):  # fmt: skip
+            raise ConfigError(
+                f"physics.command_v_ref must be a speed in (0, 1] m/s, got {v_ref!r}"
+            )
+        lo, hi = self.speed_range
+        if self.commands and not lo - 1e-9 <= v_ref <= hi + 1e-9:
+            raise ConfigError(
+                f"physics.command_v_ref ({v_ref:g} m/s) must lie in speed_range "
+                f"{list(self.speed_range)}: it is segment 0's command"
             )
         settle = self.command_settle
         if not (np.isfinite(settle) and settle >= 0):

@@ -13,7 +13,7 @@ to hold, waypoints to follow).
 
 A schedule splits a walk of S s into ``physics.command_segments`` equal
 segments, each with one command ``(v, w)``: segment 0 the neutral command
-``(command.V_REF, 0)`` (the robot starts from standing on the gait it was
+``(physics.command_v_ref, 0)`` (the robot starts from standing on the gait it was
 seeded with), the others uniform in ``speed_range`` x ``turn_range`` from one
 NumPy stream ``[COMMAND_STREAM, seed(, draw)]``, so every genome of a draw
 walks the same schedules (common random numbers, like the starts).
@@ -70,7 +70,7 @@ def schedules(physics: PhysicsConfig, seed: int, draw: int = 0) -> np.ndarray:
     u = rng.random((k, n, 2))
     (v0, v1), (w0, w1) = physics.speed_range, physics.turn_range
     seg = np.stack([v0 + (v1 - v0) * u[..., 0], w0 + (w1 - w0) * u[..., 1]], -1)
-    seg[:, 0] = (command.V_REF, 0.0)
+    seg[:, 0] = (physics.command_v_ref, 0.0)
     return np.repeat(seg, _segment_length(physics), axis=1)[:, :t].astype(np.float32)
 
 
@@ -154,17 +154,18 @@ def tracking(obs, cmd, first, physics: PhysicsConfig):
 # -- commanded walks --------------------------------------------------------------
 
 
-def rollout(controller: Controller, W, mu, K, cmds):
+def rollout(controller: Controller, W, mu, K, cmds, v_ref: float = command.V_REF):
     """Servo targets ``q[T, 12]`` of one genome under commands ``cmds[T, 2]``
-    (``command.step`` each cycle from the oscillator's start state)."""
+    (``command.step`` each cycle from the oscillator's start state, about
+    the neutral speed ``v_ref``)."""
 
     def body(s, c):
-        return command.step(controller, W, mu, K, s, c)
+        return command.step(controller, W, mu, K, s, c, v_ref)
 
     return jax.lax.scan(body, oscillator.default_state(), cmds)[1]
 
 
-def rollout_genes(controller: Controller, genes, cmds):
+def rollout_genes(controller: Controller, genes, cmds, v_ref: float = command.V_REF):
     """Targets ``[N, K, T, 12]`` of ``genes[N, 53 + 4]`` (gait, then command
     gains), each under every schedule ``cmds[K, T, 2]`` (``lax.map`` over the
     genomes and the schedules, as ``Controller.rollout_genes``: a vmap lets
@@ -174,7 +175,7 @@ def rollout_genes(controller: Controller, genes, cmds):
     def one(g):
         W, mu = genome.decode(g[: genome.N_GENES])
         K = command.gains(g)
-        return jax.lax.map(lambda c: rollout(controller, W, mu, K, c), cmds)
+        return jax.lax.map(lambda c: rollout(controller, W, mu, K, c, v_ref), cmds)
 
     return jax.lax.map(one, genes)
 
@@ -209,6 +210,7 @@ class Steerer:
         rounded to float32 as every walk of the evaluator starts.
       disturbances: one ``walk3d.Disturbance`` per robot (pushes, model
         variations; its latency and IMU noise are not applied here), or None.
+      v_ref: the neutral speed command (m/s; ``physics.command_v_ref``).
     """
 
     genes: np.ndarray
@@ -218,6 +220,7 @@ class Steerer:
     qpos0: np.ndarray
     qvel0: np.ndarray
     disturbances: tuple | None = None
+    v_ref: float = command.V_REF
 
     def __post_init__(self):
         e = walk3d.env(self.cfg)
@@ -230,13 +233,13 @@ class Steerer:
         )
         G = jnp.asarray(feedback.matrix(fb, r, self.cfg.reading))
         K = jnp.asarray(np.asarray(self.K, np.float32))
-        osc, reading, feet = e.osc_params, self.cfg.reading, e.feet
+        osc, reading, feet, v_ref = e.osc_params, self.cfg.reading, e.feet, self.v_ref
 
         @jax.jit
         def cycle(s, senses, cmd):
             def one(s, se, c):
                 return walk3d.feedback_step(
-                    osc, reading, feet, W, mu, G, s, se, K=K, cmd=c
+                    osc, reading, feet, W, mu, G, s, se, K=K, cmd=c, v_ref=v_ref
                 )
 
             return jax.vmap(one)(s, senses, cmd)

@@ -1045,21 +1045,21 @@ def robustness(genes, seconds: float, n: int, noise: float, seed: int = 0,
 
 
 def feedback_step(osc, reading: str, feet, W, mu, G, s, senses, eps=None, K=None,
-                  cmd=None):  # fmt: skip
+                  cmd=None, v_ref: float = command.V_REF):  # fmt: skip
     """One control cycle of the oscillator with feedback: ``(state, q[12])``.
 
     The tonic input adds ``G[12, 5] @ feedback.signals`` of the trunk's tilt
     and gyro and the soles' heights (``senses[9]``, read after the previous
     cycle), ``eps[5]`` of IMU noise added to the tilt and gyro read. With
     command gains ``K[4]`` the cycle follows command ``cmd[2]``
-    (``command.step``)."""
+    (``command.step``, about the neutral speed ``v_ref``)."""
     tilt, gyro = humanoid.quat_to_tilt(senses[:4]), senses[4:7]
     if eps is not None:
         tilt, gyro = tilt + eps[:2], gyro + eps[2:]
     u = G @ feedback.signals(tilt, gyro, senses[7:9])
     if K is not None:
         legs = Controller(osc=osc, reading=reading, feet=feet)
-        return command.step(legs, W, mu, K, s, cmd, tonic=osc.tonic + u)
+        return command.step(legs, W, mu, K, s, cmd, v_ref, tonic=osc.tonic + u)
     legs = Controller(osc=osc.replace(tonic=osc.tonic + u), reading=reading, feet=feet)
     s, _, q = legs.step(W, mu, s)
     return s, q
@@ -1074,7 +1074,7 @@ def closed_loop(impl: str, env_cfg: humanoid.HumanoidConfig, W, mu, G, qpos0, qv
                 n_steps: int, osc: oscillator.OscillatorParams,
                 disturbances: tuple[Disturbance, ...] | None = None,
                 draw=None, max_latency: int = 0, K=None,
-                commands=None):  # fmt: skip
+                commands=None, v_ref: float = command.V_REF):  # fmt: skip
     """Walks with sensory feedback: ``obs[B, T, 15]`` (module docstring).
 
     Args:
@@ -1097,8 +1097,9 @@ def closed_loop(impl: str, env_cfg: humanoid.HumanoidConfig, W, mu, G, qpos0, qv
         are at most ``max_latency`` cycles.
       K, commands: steering (``cpgevo.body.steer``): command gains ``[B, 4]``
         and each walk's commands ``[B, T, 2]``; None: no commands.
+      v_ref: the neutral speed command of ``commands`` (static).
     """
-    steer = {} if K is None else {"K": K, "commands": commands}
+    steer = {} if K is None else {"K": K, "commands": commands, "v_ref": v_ref}
     with jax.ensure_compile_time_eval():  # built once, outside any trace
         e = env(env_cfg)
         cphys = c_physics(env_cfg) if impl == "c" else None
@@ -1116,7 +1117,7 @@ def closed_loop(impl: str, env_cfg: humanoid.HumanoidConfig, W, mu, G, qpos0, qv
         return _disturbed_loop(impl, e, cphys, env_cfg, W, mu, G, qpos0, qvel0,
                                n_steps, osc, dists, **steer)  # fmt: skip
 
-    cycle = functools.partial(feedback_step, osc, env_cfg.reading, e.feet)
+    cycle = functools.partial(feedback_step, osc, env_cfg.reading, e.feet, v_ref=v_ref)
 
     osc0 = jax.tree.map(
         lambda x: jnp.broadcast_to(x, (b,) + jnp.shape(x)), oscillator.default_state()
@@ -1155,7 +1156,8 @@ def closed_loop(impl: str, env_cfg: humanoid.HumanoidConfig, W, mu, G, qpos0, qv
 
 def _disturbed_loop(impl: str, e: humanoid.HumanoidEnv, cphys, env_cfg, W, mu, G,
                     qpos0, qvel0, n_steps: int, osc, dists, draw=None,
-                    max_latency: int = 0, K=None, commands=None):  # fmt: skip
+                    max_latency: int = 0, K=None, commands=None,
+                    v_ref: float = command.V_REF):  # fmt: skip
     """:func:`closed_loop` with a :class:`Disturbance` per walk (``dists``
     a tuple of B, or with a traced ``draw`` a host function of it)."""
     b = W.shape[0]
@@ -1168,7 +1170,7 @@ def _disturbed_loop(impl: str, e: humanoid.HumanoidEnv, cphys, env_cfg, W, mu, G
         fields, push, lat, noise = drawn_arrays(e, dists, draw, b, n_steps)
         depth = max_latency
 
-    cycle = functools.partial(feedback_step, osc, env_cfg.reading, e.feet)
+    cycle = functools.partial(feedback_step, osc, env_cfg.reading, e.feet, v_ref=v_ref)
 
     osc0 = jax.tree.map(
         lambda x: jnp.broadcast_to(x, (b,) + jnp.shape(x)), oscillator.default_state()

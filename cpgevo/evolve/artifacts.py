@@ -181,7 +181,7 @@ def _command_record(K, physics) -> dict:
         "command_genes": command.N_GENES,
         "commands": {
             **dict(zip(command.GENE_NAMES, map(float, K), strict=True)),
-            "v_ref": command.V_REF,
+            "v_ref": physics.command_v_ref,
             "speed_range": list(physics.speed_range),
             "turn_range": list(physics.turn_range),
         },
