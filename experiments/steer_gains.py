@@ -7,7 +7,8 @@ from their prior (docs/results.md: the fitness's noise is larger than what
 the gains change). This walks the run's gait in MuJoCo C (float64)
 with ``cpgevo steer``'s loops on (the heading loop and the speed loop,
 ``cpgevo.analysis.steer_run``) at every pair of ``stride_per_speed`` x
-``rate_per_speed`` on the grid, the turn gains kept, at the commands of
+``rate_per_speed`` on the grid (and of the turn gains ``stride_per_turn``
+x ``yaw_per_turn`` with ``--asym`` / ``--yaw``; else they are kept), at the commands of
 ``steer_eval.py`` (0.05-0.20 m/s with no turn, -0.3..0.3 rad/s at 0.1
 m/s: the speed loop runs in the turns too), from ``--starts`` perturbed
 starts of the check's stream at ``--seed`` (7 by default: not
@@ -122,6 +123,15 @@ def main(argv=None) -> int:
         "--rate", type=_floats, default=RATE, help="rate_per_speed values, a,b,c"
     )
     p.add_argument(
+        "--asym",
+        type=_floats,
+        help="stride_per_turn values, a,b,c (default: the run's; a negative "
+        "first value as --asym=-1,1)",
+    )
+    p.add_argument(
+        "--yaw", type=_floats, help="yaw_per_turn values, a,b,c (default: the run's)"
+    )
+    p.add_argument(
         "--prior",
         action="store_true",
         help="RUN is any 3-D run: the turn gains are command.GENE_START's",
@@ -147,18 +157,23 @@ def _run(a) -> int:
     if a.starts < 1:
         raise ConfigError("--starts must be >= 1")
     low, high = command.GENE_MIN, command.GENE_MAX
-    for name, vals, i in (("--stride", a.stride, 0), ("--rate", a.rate, 1)):
-        if not all(np.isfinite(x) and low[i] <= x <= high[i] for x in vals):
+    grid = (("--stride", a.stride), ("--rate", a.rate), ("--asym", a.asym),
+            ("--yaw", a.yaw))  # fmt: skip
+    for i, (name, vals) in enumerate(grid):
+        if vals is not None and not all(
+            np.isfinite(x) and low[i] <= x <= high[i] for x in vals
+        ):
             raise ConfigError(f"{name} values must be in [{low[i]:g}, {high[i]:g}]")
     gait = steer_run.load(a.run, prior=a.prior, v_ref=a.v_ref)
+    a.asym = a.asym or (float(gait.K[2]),)
+    a.yaw = a.yaw or (float(gait.K[3]),)
     rows = []
-    for k0, k1 in itertools.product(a.stride, a.rate):
-        K = [k0, k1, float(gait.K[2]), float(gait.K[3])]
-        rows.append(score(gait, K, a.starts, a.seed, a.seconds))
+    for K in itertools.product(a.stride, a.rate, a.asym, a.yaw):
+        rows.append(score(gait, list(K), a.starts, a.seed, a.seconds))
         r = rows[-1]
         print(
-            f"stride {k0:g} rate {k1:g}: {_describe(r)}, up {r['stay_up']} of "
-            f"{a.starts}",
+            f"stride {K[0]:g} rate {K[1]:g} asym {K[2]:g} yaw {K[3]:g}: "
+            f"{_describe(r)}, up {r['stay_up']} of {a.starts}",
             flush=True,
         )
     ok = [r for r in rows if min(r["stay_up"]) >= UP_SHARE * a.starts]
@@ -199,7 +214,8 @@ def _run(a) -> int:
         "by": "experiments/steer_gains.py",
         "starts": a.starts,
         "seed": a.seed,
-        "grid": {"stride_per_speed": a.stride, "rate_per_speed": a.rate},
+        "grid": dict(zip(command.GENE_NAMES, (a.stride, a.rate, a.asym, a.yaw),
+                         strict=True)),  # fmt: skip
         "prior": a.prior,
         "v_ref": gait.physics.command_v_ref,
     }
@@ -207,8 +223,9 @@ def _run(a) -> int:
     rec["wall_s"] = time.perf_counter() - t0
     (out / "steer_gains.json").write_text(json.dumps(rec, indent=1) + "\n")
     print(
-        f"steer_gains: chose stride {best['K'][0]:g}, rate {best['K'][1]:g} "
-        f"({_describe(best)}); {out} ({rec['wall_s']:.0f} s)"
+        f"steer_gains: chose stride {best['K'][0]:g}, rate {best['K'][1]:g}, "
+        f"asym {best['K'][2]:g}, yaw {best['K'][3]:g} ({_describe(best)}); {out} "
+        f"({rec['wall_s']:.0f} s)"
     )
     return 0
 
