@@ -19,7 +19,9 @@ go through ``cpgevo steer``'s loops (the heading loop for the yaw rate, the
 speed loop on the CoM's speed: ``cpgevo.body.steer.track_rate``,
 ``SpeedTracker``) unless --open-loop (both off) or --no-speed-loop;
 --no-give-up keeps the speed loop on a gait that does not answer (the loop
-before 2026-12-21). --push P pushes every robot once, P N*s sideways for 0.1 s
+before 2026-12-21); --no-take-back never takes back a robot it let go of
+whose speed then crosses the command (the loop of 2026-12-21). --push P
+pushes every robot once, P N*s sideways for 0.1 s
 7.5-7.8 s into each walk (left and right in turn; the square's walks too).
 """
 
@@ -144,6 +146,13 @@ def main(argv=None) -> int:
         help="the speed loop never lets go of a gait that does not answer "
         "(the loop before 2026-12-21)",
     )
+    p.add_argument(
+        "--no-take-back",
+        action="store_true",
+        help="a robot the speed loop let go of stays let go until the command "
+        "changes, even once its speed crosses the command (the loop of "
+        "2026-12-21)",
+    )
     a = p.parse_args(argv)
     try:
         return _run(a)
@@ -159,6 +168,7 @@ def _run(a) -> int:
         "track_turn": not a.open_loop,
         "track_speed": not (a.open_loop or a.no_speed_loop),
         "speed_give_up": not a.no_give_up,
+        "speed_take_back": not a.no_take_back,
     }
     t0 = time.perf_counter()
     gait = steer_run.load(a.run, fixed=a.fixed, prior=a.prior, v_ref=a.v_ref)

@@ -416,6 +416,35 @@ def test_the_speed_loop_lets_go_of_a_gait_that_does_not_answer():
     assert not tr.released[0] and np.allclose(out, 0.1, atol=1e-6)
 
 
+def test_the_speed_loop_takes_back_a_gait_that_crosses_its_command():
+    """Let go while too slow (0.05 m/s at a 0.1 command), the gait then
+    overshoots (0.14 from 8 s): once the measured speed crosses the command
+    the loop takes it back and slows it (down to the range's floor here;
+    the fake gait does not answer that either, so it is let go again 2 s
+    later); with ``take_back=False`` it keeps sending the command (the loop
+    of 2026-12-21)."""
+    obs = _obs_speeds(0.05, 0.14, 8.0, 1500)
+    for take_back in (True, False):
+        tr = steer.SpeedTracker((0.05, 0.2), 1, take_back=take_back)
+        out, released = [], []
+        for o in obs:
+            out.append(tr.step([0.1], o[None])[0])
+            released.append(bool(tr.released[0]))
+        out, released = np.array(out), np.array(released)
+        let_go = np.flatnonzero(released)[0]
+        assert 400 < let_go < 800 and np.all(out[let_go:800] == 0.1)
+        if take_back:
+            back = let_go + np.flatnonzero(~released[let_go:])[0]
+            # the 1 s window's mean passes 0.1 m/s 5/9 s after the step
+            assert 800 + 50 <= back <= 800 + 60
+            assert out[back] < 0.1 and out[back:].min() < 0.051
+            again = back + np.flatnonzero(released[back:])[0]
+            assert again - back > steer.SPEED_GIVE_UP_S / steer.DT
+            assert released[-1] and out[-1] == 0.1
+        else:
+            assert released[-1] and out[-1] == 0.1
+
+
 def test_the_loops_track_in_c(gait3d):
     """MuJoCo C, 10 s from standing, a weak hip-yaw gain: the heading loop
     takes the yaw rate from a third of a 0.1 rad/s command to within 0.02 of

@@ -22,7 +22,8 @@ every plan's speed by a PI loop on the CoM's speed along the heading over
 the last second (``steer.SpeedTracker``), both sending commands inside the
 run's evolved ranges. The speed loop lets go of a robot whose speed does
 not answer (capped 2 s without the speed moving; ``speed_give_up``, the
-trace's ``speed_let_go``). The speed loop reads the CoM's true position, as
+trace's ``speed_let_go``) and takes it back once its speed crosses the
+command (``speed_take_back``). The speed loop reads the CoM's true position, as
 the waypoint follower does: a robot would need an estimate of it (odometry).
 The trace keeps the plan's commands (``cmd``, what is measured against)
 and what the loops sent to the gait (``sent``).
@@ -77,6 +78,7 @@ class Plan:
     track_turn: bool = True
     track_speed: bool = True
     speed_give_up: bool = True
+    speed_take_back: bool = True
 
     def __post_init__(self):
         if self.kind not in PLANS:
@@ -281,6 +283,7 @@ def walk(
             tuple(gait.physics.speed_range),
             b,
             give_up_s=steer.SPEED_GIVE_UP_S if plan.speed_give_up else np.inf,
+            take_back=plan.speed_take_back,
         )
         if plan.track_speed
         else None

@@ -344,8 +344,12 @@ class SpeedTracker:
     ``SPEED_SETTLE_S`` into the walk on) while the measured speed has risen
     (capped low: fallen) by less than ``give_up_gain`` since the first cap,
     the loop sends the command itself (feedforward only, the integral
-    cleared) until the command changes; ``released[B]`` says which robots it
-    let go. ``give_up_s = inf`` never lets go (the loop before 2026-12-21)."""
+    cleared) until the command changes or, with ``take_back``, until the
+    measured speed crosses the command (the error changes sign: a gait slow
+    to speed up from standing that then overshoots, measured, is taken back
+    and slowed); ``released[B]`` says which robots it has let go now.
+    ``give_up_s = inf`` never lets go (the loop before 2026-12-21),
+    ``take_back = False`` never takes back (the loop of 2026-12-21)."""
 
     v_range: tuple[float, float]
     n: int
@@ -353,6 +357,7 @@ class SpeedTracker:
     ki: float = SPEED_KI
     give_up_s: float = SPEED_GIVE_UP_S
     give_up_gain: float = SPEED_GIVE_UP_GAIN
+    take_back: bool = True
 
     def __post_init__(self):
         self._width = int(round(SPEED_WINDOW_S / DT))
@@ -363,6 +368,7 @@ class SpeedTracker:
         self._v = np.full(self.n, np.nan)  # the last step's command
         self._capped = np.zeros(self.n, int)  # cycles capped under it
         self._v_cap = np.zeros(self.n)  # measured speed at its first cap
+        self._sign = np.zeros(self.n)  # the error's sign when let go
         self.released = np.zeros(self.n, bool)
 
     def step(self, v, obs) -> np.ndarray:
@@ -392,8 +398,9 @@ class SpeedTracker:
         # without the speed having moved give_up_gain from there.
         new = v != self._v
         self._v = v.copy()  # the caller may reuse its array
-        self.released &= ~new
-        self._capped = np.where(new, 0, self._capped)
+        back = self.released & (err * self._sign < 0) & self.take_back
+        self.released &= ~new & ~back
+        self._capped = np.where(new | back, 0, self._capped)
         # Not while the walk starts (a robot still speeding up from standing
         # would seem to answer the cap).
         wind_counted = wind & (self._k * DT >= SPEED_SETTLE_S - 1e-9)
@@ -404,6 +411,7 @@ class SpeedTracker:
         let_go = (self._capped * DT >= self.give_up_s - 1e-9) & (
             moved < self.give_up_gain
         )
+        self._sign = np.where(let_go & ~self.released, np.sign(err), self._sign)
         self.released |= let_go
         self._integ = np.where(self.released, 0.0, self._integ)
         out = np.clip(v + self.kp * err + self.ki * self._integ, lo, hi)
