@@ -716,15 +716,15 @@ def test_steer_gains_from_any_3d_run_with_prior_gains(steer_run_dir, tmp_path):
 
 def test_fastest_member_picks_the_fastest_that_stays_up(tmp_path, capsys):
     """experiments/fastest_member.py: the fastest member from standing among
-    those up from standing and from >= 28 of 32 starts; none: exit 1; not
-    a sweep: one line, exit 2."""
+    those up from standing and from >= 28 of 32 starts, walking >= 0.05
+    m/s; none: exit 1; not a sweep: one line, exit 2."""
     import sys
 
     sys.path.insert(0, str(Path(__file__).parents[1] / "experiments"))
     import fastest_member
 
     sweep = tmp_path / "sweep"
-    members = (("a", 0.10, False, 32), ("b", 0.25, False, 27),
+    members = (("a", 0.10, False, 32), ("b", 0.25, False, 27), ("s", 0.01, False, 32),
                ("c", 0.21, False, 28), ("d", 0.30, True, 32))  # fmt: skip
     for name, speed, fell, up in members:
         (sweep / "runs" / name).mkdir(parents=True)
@@ -735,11 +735,13 @@ def test_fastest_member_picks_the_fastest_that_stays_up(tmp_path, capsys):
     assert capsys.readouterr().out.strip() == str(sweep / "runs" / "c")
     assert fastest_member.main([str(sweep), "--up", "27"]) == 0
     assert capsys.readouterr().out.strip().endswith("b")
+    assert fastest_member.main([str(sweep), "--min-speed", "0.22"]) == 1
     assert fastest_member.main([str(sweep), "--up", "32.5"]) == 2
     assert fastest_member.main([str(tmp_path)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert err[-1] == f"fastest_member: {tmp_path} is not a finished sweep (no runs/)"
     (sweep / "runs" / "a" / "walk_check.json").unlink()
     rows = fastest_member.members(sweep)
-    assert [r["name"] for r in rows] == ["b", "c", "d"]
+    assert [r["name"] for r in rows] == ["b", "c", "d", "s"]
     assert fastest_member.fastest(rows, 32) is None
+    assert fastest_member.fastest(rows, 32, min_speed=0.0)["name"] == "s"
