@@ -74,16 +74,14 @@ def _group(gait, plan, seconds, starts, seed, impulse=0.0):
 
 def _row(name, cmd, m, key, tol):
     robots = m["robots"]
-    wins = [w for r in robots for w in r["windows"]]
-    got = [w[key] for w in wins]
-    within = [abs(w[key] - w[key + "_cmd"]) <= tol for w in wins]
+    got, within = steer_run.windows_within(robots, key, tol)
     up = [r for r in robots if r["fell_s"] is None]
     return {
         "name": name,
         "command": cmd,
         "stay_up": len(up),
         "robots": len(robots),
-        "windows": len(wins),
+        "windows": len(within),
         "within": int(sum(within)),
         "measured_mean": float(np.mean(got)) if got else None,
         "measured_min": float(np.min(got)) if got else None,

@@ -54,7 +54,7 @@ import steer_eval
 from cpgevo.analysis import steer_run
 from cpgevo.cpg import command
 from cpgevo.errors import ConfigError, CpgevoError
-from cpgevo.evolve import runfolder
+from cpgevo.evolve import artifacts, runfolder
 
 STRIDE = (0.0, 0.5, 1.0, 1.5, 2.0)
 RATE = (2.0, 3.0, 4.0)
@@ -84,9 +84,9 @@ def score(gait, K, starts: int, seed: int, seconds: float) -> dict:
             steer_run.walk(g, plan, seconds, starts, 0.02, seed, keep_qpos=False),
             seconds,
         )
-        wins = [x for r in m["robots"] for x in r["windows"]]
-        windows[key] += len(wins)
-        within[key] += sum(abs(x[key] - x[key + "_cmd"]) <= tol for x in wins)
+        ok = steer_run.windows_within(m["robots"], key, tol)[1]
+        windows[key] += len(ok)
+        within[key] += sum(ok)
         up.append(m["summary"]["stay_up"])
     return {
         "K": [float(x) for x in K],
@@ -201,13 +201,7 @@ def _run(a) -> int:
         data["genes"][-command.N_GENES :] = best["K"]
     else:
         data["genes"] = list(data["genes"]) + best["K"]
-        data["command_genes"] = command.N_GENES
-    data["commands"] = {
-        **dict(zip(command.GENE_NAMES, best["K"], strict=True)),
-        "v_ref": gait.physics.command_v_ref,
-        "speed_range": list(gait.physics.speed_range),
-        "turn_range": list(gait.physics.turn_range),
-    }
+    data.update(artifacts.command_record(best["K"], gait.physics))
     data.pop("snapshots", None)
     data["tuned"] = {
         "from": str(a.run),

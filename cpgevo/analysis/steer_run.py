@@ -424,6 +424,14 @@ def measure(trace: dict, seconds: float) -> dict:
     return {"robots": robots, "summary": summarise(robots)}
 
 
+def windows_within(robots: list[dict], key: str, tol: float):
+    """Over every robot's windows (:func:`measure`): the measured ``key``
+    ("speed" or "turn") of each and whether it is within ``tol`` of its
+    command."""
+    wins = [w for r in robots for w in r["windows"]]
+    return [w[key] for w in wins], [abs(w[key] - w[key + "_cmd"]) <= tol for w in wins]
+
+
 def summarise(robots: list[dict]) -> dict:
     """Over the robots: how many stayed up, the windows' tracking errors."""
     errs_v = [abs(w["speed"] - w["speed_cmd"]) for r in robots for w in r["windows"]]

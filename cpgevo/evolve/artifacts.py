@@ -74,7 +74,7 @@ def write_results(
             "W": np.asarray(W).tolist(),
             "mu": np.asarray(mu).tolist(),
             **_feedback_record(fb, m.cfg.physics.n_feedback_genes),
-            **_command_record(K, m.cfg.physics),
+            **command_record(K, m.cfg.physics),
             "robot": robot_record(m.cfg.fitness),
             "snapshots": [
                 {
@@ -171,7 +171,7 @@ def split_genes(genes, physics):
     return gait_genes, fb, K
 
 
-def _command_record(K, physics) -> dict:
+def command_record(K, physics) -> dict:
     """best.json's command keys of a steering run (``cpgevo steer``)."""
     if K is None:
         return {}
