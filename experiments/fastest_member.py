@@ -21,7 +21,7 @@ import json
 import sys
 from pathlib import Path
 
-from cpgevo.errors import ConfigError, CpgevoError, MissingPathError
+from cpgevo.errors import ConfigError, CpgevoError, InputFileError, MissingPathError
 from cpgevo.evolve import runfolder
 
 
@@ -36,16 +36,19 @@ def members(sweep_dir: Path) -> list[dict]:
         if not path.exists():
             continue
         c = runfolder.read_json(path)
-        out.append(
-            {
-                "name": d.name,
-                "path": str(d),
-                "speed": float(c["standing"]["forward_speed"]),
-                "fell": bool(c["standing"]["fell"]),
-                "up": int(c["perturbed"]["stay_up"]),
-                "starts": int(c["perturbed"]["starts"]),
-            }
-        )
+        try:
+            out.append(
+                {
+                    "name": d.name,
+                    "path": str(d),
+                    "speed": float(c["standing"]["forward_speed"]),
+                    "fell": bool(c["standing"]["fell"]),
+                    "up": int(c["perturbed"]["stay_up"]),
+                    "starts": int(c["perturbed"]["starts"]),
+                }
+            )
+        except (KeyError, TypeError, ValueError):
+            raise InputFileError(f"{path} is not a walk check of cpgevo") from None
     if not out:
         raise MissingPathError(f"{sweep_dir}: no member has a {runfolder.CHECK_FILE}")
     return out

@@ -740,6 +740,10 @@ def test_fastest_member_picks_the_fastest_that_stays_up(tmp_path, capsys):
     assert fastest_member.main([str(tmp_path)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert err[-1] == f"fastest_member: {tmp_path} is not a finished sweep (no runs/)"
+    (sweep / "runs" / "a" / "walk_check.json").write_text('{"standing": {}}')
+    assert fastest_member.main([str(sweep)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1].endswith("walk_check.json is not a walk check of cpgevo")
     (sweep / "runs" / "a" / "walk_check.json").unlink()
     rows = fastest_member.members(sweep)
     assert [r["name"] for r in rows] == ["b", "c", "d", "s"]
