@@ -4,6 +4,7 @@ import json
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -166,4 +167,35 @@ def test_full_disk_leaves_previous(tmp_path, monkeypatch):
     with pytest.raises(CheckpointError, match="the disk is full"):
         checkpoint.save(d, 2, tree(2))
     assert checkpoint.list_steps(d) == [1] and not list(d.glob("*.partial-*"))
+    assert checkpoint.restore(d)[0] == 1
+
+
+def test_failed_write_removes_partial_despite_late_writers(tmp_path, monkeypatch):
+    # After a failed write, tensorstore's threads may still put files in the
+    # half-written folder, so the first removal can leave it behind (a CI run
+    # once kept a "0.partial-<pid>"): removal is retried until it is gone.
+    import errno
+
+    d = tmp_path / "c"
+    checkpoint.save(d, 1, tree(1))
+
+    def full(path, tree):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    real = checkpoint.shutil.rmtree
+    calls = []
+
+    def late_writer(path, ignore_errors=False):
+        calls.append(path)
+        real(path, ignore_errors=ignore_errors)
+        if len(calls) < 3:  # a writer thread re-creates a file just after
+            Path(path).mkdir(exist_ok=True)
+            (Path(path) / "late").write_bytes(b"x")
+
+    monkeypatch.setattr(checkpoint, "_orbax_save", full)
+    monkeypatch.setattr(checkpoint.shutil, "rmtree", late_writer)
+    with pytest.raises(CheckpointError, match="the disk is full"):
+        checkpoint.save(d, 2, tree(2))
+    assert len(calls) == 3
+    assert not list(d.glob("*.partial-*"))
     assert checkpoint.restore(d)[0] == 1

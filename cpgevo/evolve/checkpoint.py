@@ -44,6 +44,7 @@ import re
 import shutil
 import sys
 import threading
+import time
 from collections.abc import Mapping
 from pathlib import Path
 
@@ -293,17 +294,32 @@ def save(
         os.rename(partial, final)
         _fsync_dir(d)
     except OSError as err:
-        shutil.rmtree(partial, ignore_errors=True)
+        _remove_partial(partial)
         reason = "the disk is full" if err.errno == errno.ENOSPC else str(err)
         raise CheckpointError(
             f"could not write checkpoint {final}: {reason}; "
             "earlier checkpoints are untouched"
         ) from err
     except BaseException:
-        shutil.rmtree(partial, ignore_errors=True)  # never leave a half write
+        _remove_partial(partial)  # never leave a half write
         raise
     prune(d, keep)
     return final
+
+
+def _remove_partial(partial: Path, tries: int = 50) -> None:
+    """Removes a half-written checkpoint folder, best effort.
+
+    After a failed write, tensorstore's threads can still create or close files
+    in the folder for a moment, so one ``rmtree`` can leave it behind (a CI run
+    once did). Retries for up to about a second, then gives up quietly: the
+    caller is raising the write's own error, and ``restore`` skips partials.
+    """
+    for _ in range(tries):
+        shutil.rmtree(partial, ignore_errors=True)
+        if not partial.exists():
+            return
+        time.sleep(0.02)
 
 
 def _restorable(directory: Path, generation: int) -> bool:
