@@ -546,8 +546,7 @@ def _cmd_walk(args):
     else:
         print(f"fitness (Eq. 13, paper weights, lower is better): {rep.fitness:.5f}")
         print(
-            "stable fitness (+ ZMP term, quick/fast presets): "
-            f"{rep.stable_fitness:.5f}"
+            f"stable fitness (+ ZMP term, quick/fast presets): {rep.stable_fitness:.5f}"
         )
     for term, value in rep.terms.items():
         print(f"  {term:<18} {value:.5f}")
@@ -897,16 +896,16 @@ def _add_steer(sub):
         "--open-loop. From standing, "
         "or --starts N perturbed starts. Writes steer.json, steer.png and "
         "steer.mp4 in --out (default RUN_DIR/steer) "
-        "(cpgevo/analysis/steer_run.py).",
+        "(cpgevo/analysis/steer_run.py). --targets instead walks the "
+        "steering targets (speeds 0.05-0.20 m/s, yaw rates -0.3..0.3 rad/s, a "
+        "1 m square) from --starts unseen perturbed starts (32) and writes "
+        "targets.json and targets.md (cpgevo/analysis/steer_targets.py).",
     )
     p.add_argument("dir", metavar="RUN_DIR", help="a finished steering run folder")
-    p.add_argument(
-        "--speed", type=float, default=0.1, help="forward speed command, m/s (0.1)"
-    )
+    p.add_argument("--speed", type=float, help="forward speed command, m/s (0.1)")
     p.add_argument(
         "--turn",
         type=float,
-        default=0.0,
         help="yaw-rate command, rad/s, > 0 turns left (0)",
     )
     p.add_argument(
@@ -933,6 +932,12 @@ def _add_steer(sub):
         metavar="FILE",
         help="a JSON list of [x, y] (m, start's frame) to visit at --speed",
     )
+    g.add_argument(
+        "--targets",
+        action="store_true",
+        help="walk the steering targets' commands from --starts unseen starts "
+        "(32) and write targets.json and targets.md",
+    )
     p.add_argument(
         "--gain",
         type=float,
@@ -948,8 +953,20 @@ def _add_steer(sub):
     p.add_argument(
         "--starts",
         type=int,
-        default=0,
-        help="walk N perturbed starts instead of standing (0)",
+        help="walk N perturbed starts instead of standing (0; --targets: 32)",
+    )
+    p.add_argument(
+        "--square-starts",
+        type=int,
+        default=8,
+        help="--targets: the square's perturbed starts (8; 0 skips the square)",
+    )
+    p.add_argument(
+        "--push",
+        type=float,
+        default=0.0,
+        help="--targets: push every robot once, N*s sideways for 0.1 s, "
+        "7.5-7.8 s into its walk, left and right in turn (0)",
     )
     p.add_argument(
         "--noise",
@@ -971,8 +988,14 @@ def _cmd_steer(args):
     from cpgevo.analysis import steer_run
 
     loops = not args.open_loop
+    if args.targets:
+        return _steer_targets(args, loops)
+    for name in ("square_starts", "push"):
+        if getattr(args, name) != _STEER_DEFAULTS[name]:
+            raise ConfigError(f"--{name.replace('_', '-')} goes with --targets")
+    args.starts = 0 if args.starts is None else args.starts
     common = {
-        "speed": args.speed,
+        "speed": 0.1 if args.speed is None else args.speed,
         "gain": args.gain,
         "track_turn": loops,
         "track_speed": loops,
@@ -991,7 +1014,9 @@ def _cmd_steer(args):
         pts = steer_run.read_waypoints(args.waypoints)
         plan = steer_run.Plan("waypoints", waypoints=pts, **common)
     else:
-        plan = steer_run.Plan("fixed", turn=args.turn, **common)
+        plan = steer_run.Plan(
+            "fixed", turn=0.0 if args.turn is None else args.turn, **common
+        )
     rec, paths = steer_run.steer_run(
         args.dir,
         plan,
@@ -1007,6 +1032,31 @@ def _cmd_steer(args):
     print("outputs: " + ", ".join(str(p) for p in paths))
     if "video_error" in rec:
         print(f"video: skipped ({rec['video_error']})")
+    return 0
+
+
+_STEER_DEFAULTS = {"square_starts": 8, "push": 0.0}
+
+
+def _steer_targets(args, loops: bool):
+    from cpgevo.analysis import steer_targets
+
+    given = [f"--{n}" for n in ("speed", "turn") if getattr(args, n) is not None]
+    if given:
+        raise ConfigError(
+            f"{' and '.join(given)}: --targets walks its own commands "
+            "(speeds 0.05-0.20 m/s, yaw rates -0.3..0.3 rad/s)"
+        )
+    loop = {"track_turn": loops, "track_speed": loops}
+    rec, paths = steer_targets.evaluate_run(
+        args.dir, out=args.out, starts=32 if args.starts is None else args.starts,
+        square_starts=args.square_starts, seconds=args.seconds, noise=args.noise,
+        seed=args.seed, push=args.push, loops=loop, log=_log,
+        **_robot_args(args),
+    )  # fmt: skip
+    print(steer_targets.table(rec))
+    print(f"cpgevo steer: targets in {rec['wall_s']:.0f} s")
+    print("outputs: " + ", ".join(str(p) for p in paths))
     return 0
 
 

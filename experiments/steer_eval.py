@@ -12,7 +12,9 @@ after 2 s of settling (cpgevo.analysis.steer_run).
 
     python experiments/steer_eval.py runs/steer_0 [--starts 32] [--out DIR]
 
-Writes steer_eval.json and steer_eval.md in --out (default RUN_DIR). With
+The evaluation is ``cpgevo steer RUN_DIR --targets``
+(cpgevo/analysis/steer_targets.py); this script adds the research switches
+and writes steer_eval.json and steer_eval.md in --out (default RUN_DIR). With
 --fixed, RUN is any 3-D run and its gait walks with every command gain at 0
 (the fixed gait: one speed, one direction), for comparison. The commands
 go through ``cpgevo steer``'s loops (the heading loop for the yaw rate, the
@@ -28,70 +30,14 @@ pushes every robot once, P N*s sideways for 0.1 s
 from __future__ import annotations
 
 import argparse
-import json
 import sys
-import time
-from pathlib import Path
 
-import numpy as np
+from cpgevo.analysis import steer_targets
+from cpgevo.errors import CpgevoError
 
-from cpgevo.analysis import steer_run
-from cpgevo.body import walk3d
-from cpgevo.errors import ConfigError, CpgevoError
-
-SPEEDS = (0.05, 0.10, 0.15, 0.20)
-TURNS = (-0.3, -0.2, -0.1, 0.0, 0.1, 0.2, 0.3)
-SPEED_TOL, TURN_TOL = 0.03, 0.1
-PUSH_AT_S = 7.5  # s: --push's first push (the second 5 s window starts at 7 s)
-
-
-def pushes(n: int, impulse: float) -> tuple | None:
-    """``--push``: robot i pushed ``impulse`` N*s for 0.1 s at 7.5 s plus a
-    tenth of a second per i mod 4 (the second window, four phases of a
-    stride), to the left (+y, the world frame) for even i, right for odd;
-    None without a push."""
-    if impulse == 0:
-        return None
-    return tuple(
-        walk3d.Disturbance(
-            push=impulse,
-            push_angle=np.pi / 2 if i % 2 == 0 else -np.pi / 2,
-            push_start=PUSH_AT_S + 0.1 * (i % 4),
-        )
-        for i in range(n)
-    )
-
-
-def _group(gait, plan, seconds, starts, seed, impulse=0.0):
-    trace = steer_run.walk(
-        gait, plan, seconds, starts, 0.02, seed, keep_qpos=False,
-        disturbances=pushes(starts, impulse),
-    )  # fmt: skip
-    m = steer_run.measure(trace, seconds)
-    m["let_go"] = trace["speed_let_go"]
-    return m
-
-
-def _row(name, cmd, m, key, tol):
-    robots = m["robots"]
-    got, within = steer_run.windows_within(robots, key, tol)
-    up = [r for r in robots if r["fell_s"] is None]
-    return {
-        "name": name,
-        "command": cmd,
-        "stay_up": len(up),
-        "robots": len(robots),
-        "windows": len(within),
-        "within": int(sum(within)),
-        "measured_mean": float(np.mean(got)) if got else None,
-        "measured_min": float(np.min(got)) if got else None,
-        "measured_max": float(np.max(got)) if got else None,
-        "heading_drift_deg_max": max(
-            (abs(r["heading_drift_deg"]) for r in up), default=None
-        ),
-        # robots the speed loop let go of (None: no speed loop)
-        "speed_let_go": None if m["let_go"] is None else int(sum(m["let_go"])),
-    }
+SPEEDS, TURNS = steer_targets.SPEEDS, steer_targets.TURNS
+SPEED_TOL, TURN_TOL = steer_targets.SPEED_TOL, steer_targets.TURN_TOL
+FILES = ("steer_eval.json", "steer_eval.md")
 
 
 def main(argv=None) -> int:
@@ -160,92 +106,20 @@ def main(argv=None) -> int:
 
 
 def _run(a) -> int:
-    if not (np.isfinite(a.push) and 0 <= a.push <= 10):
-        raise ConfigError(f"--push must be 0..10 N*s, got {a.push}")
-    track = {
+    loops = {
         "track_turn": not a.open_loop,
         "track_speed": not (a.open_loop or a.no_speed_loop),
         "speed_give_up": not a.no_give_up,
         "speed_take_back": not a.no_take_back,
     }
-    t0 = time.perf_counter()
-    gait = steer_run.load(a.run, fixed=a.fixed, prior=a.prior, v_ref=a.v_ref)
-    out = Path(a.out or a.run)
-    out.mkdir(parents=True, exist_ok=True)
-    rows = []
-    for v in SPEEDS:
-        plan = steer_run.Plan("fixed", speed=v, turn=0.0, **track)
-        steer_run.check_plan(plan, gait)
-        m = _group(gait, plan, a.seconds, a.starts, a.seed, a.push)
-        rows.append(_row("speed", [v, 0.0], m, "speed", SPEED_TOL))
-        print(rows[-1], file=sys.stderr, flush=True)
-    for w in TURNS:
-        plan = steer_run.Plan("fixed", speed=0.1, turn=w, **track)
-        steer_run.check_plan(plan, gait)
-        m = _group(gait, plan, a.seconds, a.starts, a.seed, a.push)
-        rows.append(_row("turn", [0.1, w], m, "turn", TURN_TOL))
-        print(rows[-1], file=sys.stderr, flush=True)
-    plan = steer_run.Plan(
-        "waypoints", speed=0.1, waypoints=steer_run.square(1.0), **track
-    )
-    trace = steer_run.walk(
-        gait, plan, a.square_seconds, a.square_starts, 0.02, a.seed,
-        keep_qpos=False, disturbances=pushes(a.square_starts, a.push),
+    rec, paths = steer_targets.evaluate_run(
+        a.run, out=a.out or a.run, files=FILES, fixed=a.fixed, prior=a.prior,
+        v_ref=a.v_ref, starts=a.starts, square_starts=a.square_starts,
+        seconds=a.seconds, square_seconds=a.square_seconds, seed=a.seed,
+        push=a.push, loops=loops, log=lambda line: print(line, file=sys.stderr),
     )  # fmt: skip
-    sq = steer_run.measure(trace, a.square_seconds)
-    square = {
-        "closed": sq["summary"].get("closed"),
-        "robots": len(sq["robots"]),
-        "closest_m": [r["closest_m"] for r in sq["robots"]],
-        "reached_s": [r["reached_s"] for r in sq["robots"]],
-        "fell_s": [r["fell_s"] for r in sq["robots"]],
-        "speed_let_go": trace["speed_let_go"],
-    }
-    rec = {
-        "run": str(a.run),
-        "seconds": a.seconds,
-        "starts": a.starts,
-        "seed": a.seed,
-        "push_Ns": a.push,
-        "gains": dict(zip(steer_run.GENE_NAMES, map(float, gait.K), strict=True)),
-        "v_ref": gait.physics.command_v_ref,
-        "loops": track,
-        "rows": rows,
-        "square": square,
-        "wall_s": time.perf_counter() - t0,
-    }
-    (out / "steer_eval.json").write_text(json.dumps(rec, indent=1) + "\n")
-    lines = [
-        "| test | command (v, w) | stay up | windows within tol "
-        "| measured mean (min..max) | heading drift max |",
-        "|---|---|---|---|---|---|",
-    ]
-    for r in rows:
-        mean = (
-            "-"
-            if r["measured_mean"] is None
-            else f"{r['measured_mean']:+.3f} "
-            f"({r['measured_min']:+.3f}..{r['measured_max']:+.3f})"
-        )
-        drift = (
-            "-"
-            if r["heading_drift_deg_max"] is None
-            else f"{r['heading_drift_deg_max']:.0f} deg"
-        )
-        lines.append(
-            f"| {r['name']} | {r['command'][0]:.2f}, {r['command'][1]:+.1f} | "
-            f"{r['stay_up']}/{r['robots']} | {r['within']}/{r['windows']} | {mean} "
-            f"| {drift} |"
-        )
-    worst = [max(c) for c in square["closest_m"]]
-    lines.append("")
-    lines.append(
-        f"square 1 m at 0.1 m/s: closed by {square['closed']} of {square['robots']}; "
-        f"worst closest approach per robot {', '.join(f'{x:.2f}' for x in worst)} m"
-    )
-    (out / "steer_eval.md").write_text("\n".join(lines) + "\n")
-    print("\n".join(lines))
-    print(f"steer_eval: {rec['wall_s']:.0f} s; {out / 'steer_eval.json'}")
+    print(steer_targets.table(rec))
+    print(f"steer_eval: {rec['wall_s']:.0f} s; {paths[0]}")
     return 0
 
 

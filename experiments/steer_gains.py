@@ -49,9 +49,8 @@ import time
 from pathlib import Path
 
 import numpy as np
-import steer_eval
 
-from cpgevo.analysis import steer_run
+from cpgevo.analysis import steer_run, steer_targets
 from cpgevo.cpg import command
 from cpgevo.errors import ConfigError, CpgevoError
 from cpgevo.evolve import artifacts, runfolder
@@ -69,12 +68,11 @@ def _floats(text: str) -> tuple[float, ...]:
 
 
 def score(gait, K, starts: int, seed: int, seconds: float) -> dict:
-    """One pair's counts over ``steer_eval.py``'s commands (loops on): the
+    """One pair's counts over the targets' commands (``steer_targets``, loops on): the
     speed rows' windows within +-0.03 m/s, the turn rows' within +-0.1
     rad/s, and the robots up at each command."""
     g = dataclasses.replace(gait, K=np.asarray(K, np.float32))
-    rows = [(v, 0.0, "speed", steer_eval.SPEED_TOL) for v in steer_eval.SPEEDS]
-    rows += [(0.1, w, "turn", steer_eval.TURN_TOL) for w in steer_eval.TURNS]
+    rows = [(v, w, key, tol) for _, v, w, key, tol in steer_targets.commands()]
     within = {"speed": 0, "turn": 0}
     windows = {"speed": 0, "turn": 0}
     up = []
@@ -208,8 +206,9 @@ def _run(a) -> int:
         "by": "experiments/steer_gains.py",
         "starts": a.starts,
         "seed": a.seed,
-        "grid": dict(zip(command.GENE_NAMES, (a.stride, a.rate, a.asym, a.yaw),
-                         strict=True)),  # fmt: skip
+        "grid": dict(
+            zip(command.GENE_NAMES, (a.stride, a.rate, a.asym, a.yaw), strict=True)
+        ),  # fmt: skip
         "prior": a.prior,
         "v_ref": gait.physics.command_v_ref,
     }

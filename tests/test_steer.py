@@ -567,6 +567,55 @@ def test_cpgevo_steer_refuses_bad_input_before_writing(
     assert not out.exists()
 
 
+def test_cpgevo_steer_targets_is_steer_evals_evaluation(steer_run_dir, tmp_path):
+    """``cpgevo steer --targets`` walks every target row (and the square
+    unless --square-starts 0) and writes targets.json / targets.md; its rows
+    are experiments/steer_eval.py's to the bit (one evaluation,
+    ``steer_targets``)."""
+    import sys
+
+    from cpgevo.analysis import steer_targets
+
+    out = tmp_path / "targets"
+    argv = ["steer", str(steer_run_dir), "--targets", "--starts", "1",
+            "--square-starts", "0", "--seconds", "1", "--out", str(out)]  # fmt: skip
+    assert cli.main(argv) == 0
+    rec = json.loads((out / "targets.json").read_text())
+    names = [(r["name"], r["command"]) for r in rec["rows"]]
+    assert names == [(n, [v, w]) for n, v, w, _, _ in steer_targets.commands()]
+    assert rec["square"] is None and rec["loops"]["track_speed"] is True
+    assert all(r["robots"] == 1 for r in rec["rows"])
+    assert (out / "targets.md").read_text().startswith("| test |")
+    sys.path.insert(0, str(Path(__file__).parents[1] / "experiments"))
+    import steer_eval
+
+    other = tmp_path / "eval"
+    argv = [str(steer_run_dir), "--starts", "1", "--square-starts", "0",
+            "--seconds", "1", "--out", str(other)]  # fmt: skip
+    assert steer_eval.main(argv) == 0
+    assert json.loads((other / "steer_eval.json").read_text())["rows"] == rec["rows"]
+
+
+@pytest.mark.parametrize(
+    "args, match",
+    [
+        (["--targets", "--speed", "0.1"], "--targets walks its own commands"),
+        (["--targets", "--push", "-1"], "--push must be in [0, 10]"),
+        (["--targets", "--starts", "0"], "--starts must be an integer in [1, 256]"),
+        (["--targets", "--seconds", "nan"], "--seconds must be in [1, 600]"),
+        (["--push", "1"], "--push goes with --targets"),
+    ],
+)
+def test_cpgevo_steer_targets_refuses_bad_input_before_writing(
+    steer_run_dir, tmp_path, capsys, args, match
+):
+    out = tmp_path / "targets"
+    rc = cli.main(["steer", str(steer_run_dir), "--out", str(out), *args])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and match in err[-1], err
+    assert not out.exists()
+
+
 def test_a_command_table_is_read_and_checked(tmp_path):
     from cpgevo.analysis import steer_run
 
