@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cpgevo.body import feedback, fitness3d, physics, walk3d
+from cpgevo.body import feedback, fitness3d, humanoid, physics, walk3d
 from cpgevo.cpg import gait, genome, oscillator
 from cpgevo.cpg.controller import Controller
 from cpgevo.model.robot import load_robot
@@ -373,3 +373,96 @@ def test_imu_noise_reaches_the_feedback_only(ec, genes3d):
 
     np.testing.assert_array_equal(walk(0 * G, noisy), walk(0 * G, None))
     assert np.max(np.abs(walk(G, noisy) - walk(G, None))) > 1e-5
+
+
+def test_walks_that_stop_at_their_fall_score_as_the_full_walks(ec, genes3d):
+    """``until_fall``: each walk stops once fallen (a chunk of cycles after
+    its fall at most); up to its first fall it is the full walk bit for bit,
+    after it the fall's cycle repeats, and the 3-D fitness of every walk is
+    the same to the bit. Two walks walk on, two are pushed over (one with a
+    model copy, heavier), so both code paths of the models are crossed."""
+    cp = walk3d.c_physics(ec)
+    env = walk3d.env(ec)
+    t = 3 * walk3d.FALL_CHUNK + 40
+    targets = np.repeat(walk3d.servo_targets(env, genes3d[None], t), 4, axis=0)
+    qpos, qvel = _starts(ec, 4)
+    shove = walk3d.Disturbance(push=6.0, push_angle=np.pi / 2, push_start=0.2)
+    dists = [walk3d.Disturbance(), walk3d.Disturbance(push=0.3, push_start=0.5),
+             shove, shove.replace(mass_scale=1.1)]  # fmt: skip
+    full = cp.run(qpos, qvel, targets, dists)
+    cut = cp.run(qpos, qvel, targets, dists, until_fall=True)
+    fell = humanoid.fallen(full[..., 4], full[..., 2], np.isfinite(full).all(-1), ec)
+    first = np.where(fell.any(1), fell.argmax(1), t)
+    assert first[0] == first[1] == t and first[2] < t - walk3d.FALL_CHUNK
+    assert first[3] < t - walk3d.FALL_CHUNK
+    np.testing.assert_array_equal(cut[:2], full[:2])
+    for i in (2, 3):
+        f = first[i]
+        np.testing.assert_array_equal(cut[i, : f + 1], full[i, : f + 1])
+        stop = f + walk3d.FALL_CHUNK  # the chunk that saw the fall, at most
+        assert np.all(cut[i, stop:] == cut[i, stop - 1]), "it walked on"
+        assert not np.array_equal(cut[i], full[i])
+    ph = physics.PhysicsConfig(kind="3d", seconds=t * walk3d.DT, starts=4)
+    fcfg, params = fitness.default_config(), fitness.default_params()
+
+    def score(obs):
+        return jax.vmap(
+            lambda o: fitness3d.score_walk(o, params, fcfg, ph, ec, env.robot)
+        )(jnp.asarray(obs))
+
+    for a, b in zip(score(full), score(cut), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+@pytest.mark.parametrize("disturbed", [False, True])
+def test_closed_loop_walks_that_stop_at_their_fall_score_the_same(
+    ec, genes3d, disturbed
+):
+    """The closed loop with ``until_fall``: a walk the fall test sees down
+    is no longer stepped and repeats its fall's observation; up to it every
+    walk is the full walk bit for bit, and every score is the same. Three
+    walks with a roll gain, two of them shoved over (one heavier: a model
+    copy) when ``disturbed``, else by their start; the full loop walks on."""
+    env = walk3d.env(ec)
+    t = 90
+    qpos, qvel = _starts(ec, 3)
+    qpos, qvel = qpos.astype(np.float32), qvel.astype(np.float32)
+    genes = np.repeat(genes3d[None], 3, axis=0)
+    G = np.zeros((3, 12, 5), np.float32)
+    G[:, 1, 0] = 0.3  # some feedback, so the loop is closed
+    shove = walk3d.Disturbance(push=6.0, push_angle=np.pi / 2, push_start=0.2)
+    if disturbed:
+        d = (walk3d.Disturbance(), shove, shove.replace(mass_scale=1.1))
+    else:
+        d = None
+        qvel = qvel.copy()
+        qvel[1:, 1] = 3.0  # thrown sideways at the start
+    W, mu = genome.decode(jnp.asarray(genes))
+    osc = oscillator.default_params()
+    walks = [
+        np.asarray(
+            jax.jit(
+                lambda *a, u=u: walk3d.closed_loop("c", ec, *a, t, osc, d, until_fall=u)
+            )(W, mu, jnp.asarray(G), qpos, qvel)
+        )
+        for u in (False, True)
+    ]
+    full, cut = walks
+    fell = humanoid.fallen(full[..., 4], full[..., 2], np.isfinite(full).all(-1), ec)
+    first = np.where(fell.any(1), fell.argmax(1), t)
+    assert first[0] == t and first[1] < t - 10 and first[2] < t - 10
+    np.testing.assert_array_equal(cut[0], full[0])
+    for i in (1, 2):
+        f = first[i]
+        np.testing.assert_array_equal(cut[i, : f + 1], full[i, : f + 1])
+        assert np.all(cut[i, f:] == cut[i, f]) and not np.array_equal(cut[i], full[i])
+    ph = physics.PhysicsConfig(kind="3d", seconds=t * walk3d.DT, starts=3)
+    fcfg, params = fitness.default_config(), fitness.default_params()
+
+    def score(obs):
+        return jax.vmap(
+            lambda o: fitness3d.score_walk(o, params, fcfg, ph, ec, env.robot)
+        )(jnp.asarray(obs))
+
+    for a, b in zip(score(full), score(cut), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))

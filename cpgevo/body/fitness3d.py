@@ -30,7 +30,9 @@ so a gait scored here is what ``humanoid.HumanoidEnv`` and
 
 A walk ends at its first fall (``humanoid.fallen``: tilt, height, non-finite;
 the starts are ``humanoid.starts``'): nothing after
-it is scored. Per walk::
+it is scored, and in MuJoCo C nothing after it is simulated either (an
+open-loop walk stops within ``walk3d.FALL_CHUNK`` cycles of it, a closed-loop
+one at the next cycle: the same score). Per walk::
 
     f = Eq. (13)'s terms and the ZMP term, measured in 3-D, over the scored
         steps before the fall (``fitness.combine`` with the run's weights)
@@ -307,7 +309,8 @@ def evaluator(physics: PhysicsConfig, seed: int):
             W, mu, G = (jnp.repeat(x, k, axis=0) for x in (W, mu, G))
             obs = walk3d.closed_loop(impl, env_cfg, W, mu, G, qpos0, qvel0, t, osc,
                                      rows, max_latency=physics.latency,
-                                     **extra, **steering)  # fmt: skip
+                                     until_fall=True, **extra,
+                                     **steering)  # fmt: skip
         else:
             legs = Controller(osc=osc, reading=fconfig.reading, feet=env.feet)
             if physics.commands:
@@ -318,7 +321,11 @@ def evaluator(physics: PhysicsConfig, seed: int):
                 targets = legs.rollout_genes(genes, t)
                 targets = jnp.repeat(targets, k, axis=0)  # [N*K, T, 12], genome-major
             if impl == "c":
-                obs = walk3d.observe_c(cphys, qpos0, qvel0, targets, rows, **extra)
+                # A walk is scored up to its first fall: the physics stops
+                # there (the same fitness to the bit, the fallen walks' rest
+                # not simulated).
+                obs = walk3d.observe_c(cphys, qpos0, qvel0, targets, rows, **extra,
+                                       until_fall=True)  # fmt: skip
             else:
                 obs = walk3d.observe_mjx(env, qpos0, qvel0, targets, rows, **extra)
         f, terms = jax.vmap(

@@ -23,7 +23,10 @@ targets do not depend on the body, so they are computed first
 go: in MuJoCo C one ``mujoco.rollout`` over the batch (:class:`CPhysics`;
 from inside jit :func:`observe_c`, a ``jax.pure_callback``; on the host
 :func:`c_walk` / :func:`c_first_fall`, float64, stopped at the first fall),
-in MJX :func:`observe_mjx`. :func:`mjx_walks` walks genomes in the MJX env
+in MJX :func:`observe_mjx`. The evaluator's walks stop at their fall
+(``until_fall``: chunks on a ``mujoco.batch.Batch``, the same steps bit for
+bit, the fallen walks dropped after each chunk; :meth:`CPhysics.rollout`).
+:func:`mjx_walks` walks genomes in the MJX env
 itself (``humanoid.rollout``: a fallen robot is put back and the gait goes
 on, so every fall is counted).
 
@@ -95,6 +98,11 @@ N_OBS = len(OBS)
 # (w, x, y, z), its gyro (rad/s) and the two soles' bottom heights (m).
 N_SENSE = 9
 DT = oscillator.CONTROL_PERIOD_S
+# Walks that stop at their fall (CPhysics.rollout(until_fall=True)): checked
+# every FALL_CHUNK cycles, fallen by FALL_MARGIN beyond the fall test's
+# thresholds (uprightness, m of height) so float32 rounding cannot undo it.
+FALL_CHUNK = 25
+FALL_MARGIN = 1e-3
 
 
 @dataclasses.dataclass(frozen=True)
@@ -385,14 +393,18 @@ class CPhysics:
             [sens[..., qa : qa + 4], sens[..., ga : ga + 3], soles], axis=-1
         ).astype(np.float32)
 
-    def rollout(self, qpos0, qvel0, ctrl, disturbances=None) -> tuple[np.ndarray, ...]:
+    def rollout(self, qpos0, qvel0, ctrl, disturbances=None,
+                until_fall: bool = False) -> tuple[np.ndarray, ...]:  # fmt: skip
         """``(qpos, qvel, sensordata)`` (float64, ``[B, T, .]``) after each
         control cycle of controls ``ctrl[B, T, nu]`` (each held for the
         cycle's ``n_substeps`` physics steps), from rest in ``qpos0``,
         ``qvel0``: the one ``mujoco.rollout`` call. ``disturbances`` (one
         :class:`Disturbance` per walk, or None) give each walk its model copy
         and its push (``xfrc_applied`` in the controls); their latency is the
-        caller's (:meth:`walk`)."""
+        caller's (:meth:`walk`). ``until_fall``: a walk stops once it has
+        fallen (:meth:`_rollout_until_fall`): its records up to and
+        including the cycle it is first seen fallen are the full walk's bit
+        for bit, the later ones repeat that cycle's."""
         b, t = ctrl.shape[:2]
         n_sub, m = self.env.config.n_substeps, self.model
         ctrl = np.repeat(np.asarray(ctrl, np.float64), n_sub, axis=1)
@@ -404,6 +416,8 @@ class CPhysics:
                 xfrc = self._push_forces(dists, t * n_sub)
                 ctrl = np.concatenate([ctrl, xfrc], axis=-1)
                 spec = spec | mujoco.mjtState.mjSTATE_XFRC_APPLIED
+        if until_fall:
+            return self._rollout_until_fall(qpos0, qvel0, ctrl, models, spec, t)
         with self._lock:  # one rollout at a time on the pool and its datas
             state0 = self.initial_state(qpos0, qvel0)
             if self._pool is None:
@@ -417,10 +431,66 @@ class CPhysics:
         qvel = state[..., 1 + m.nq : 1 + m.nq + m.nv]
         return qpos, qvel, sens
 
-    def walk(self, qpos0, qvel0, targets, disturbances=None) -> np.ndarray:
+    def _rollout_until_fall(self, qpos0, qvel0, ctrl, models, spec, t: int):
+        """:meth:`rollout` in chunks of :data:`FALL_CHUNK` cycles on a
+        ``mujoco.batch.Batch`` (the closed loop's rows, which carry the
+        solver's warm start: the same steps as ``mujoco.rollout``'s, bit for
+        bit, tested), each chunk walking only the walks still up: after each,
+        a walk whose last cycle is fallen (:func:`humanoid.fallen` of its
+        float32 observation, by a margin of :data:`FALL_MARGIN`, so that the
+        evaluator's own test on those float32 numbers sees the fall there too)
+        stops, its remaining records repeating that cycle's. A fitness that
+        scores a walk up to its first fall (``fitness3d.score_walk``) is the
+        same to the bit, at the cost of the walks still up: evolution walks
+        many genomes that fall within a second or two."""
+        b, m, n_sub = len(qpos0), self.model, self.env.config.n_substeps
+        state0, _ = self.start(qpos0, qvel0)
+        qpos = np.zeros((b, t, m.nq))
+        qvel = np.zeros((b, t, m.nv))
+        sens = np.zeros((b, t, m.nsensordata))
+        record = ("qpos", "qvel", "sensordata")
+        cfg = self.env.config
+        with self._lock:
+            st = self._stepper(b)
+            if models is m or all(mi is m for mi in models):
+                models = None
+            else:
+                models = tuple(models)
+            if st.models is not models:
+                st.batch.set_models(models)
+                st.models = models
+            st.batch.state[:] = state0
+            alive = np.arange(b)
+            for c0 in range(0, t, FALL_CHUNK):
+                c1 = min(t, c0 + FALL_CHUNK)
+                rec = st.batch.rollout(
+                    nstep=(c1 - c0) * n_sub, ids=alive, record=record,
+                    control=ctrl[alive, c0 * n_sub : c1 * n_sub],
+                    control_spec=int(spec),
+                )  # fmt: skip
+                for out, key in zip((qpos, qvel, sens), record, strict=True):
+                    out[alive, c0:c1] = rec[key][:, n_sub - 1 :: n_sub]
+                last = self._observe(
+                    qpos[alive, c1 - 1], qvel[alive, c1 - 1], sens[alive, c1 - 1]
+                ).astype(np.float32)
+                finite = np.all(np.isfinite(last), axis=-1)
+                down = humanoid.fallen(
+                    last[:, 4] + FALL_MARGIN, last[:, 2] + FALL_MARGIN, finite, cfg
+                )
+                if c1 < t and down.any():
+                    gone = alive[down]
+                    for out in (qpos, qvel, sens):
+                        out[gone, c1:] = out[gone, c1 - 1 : c1]
+                    alive = alive[~down]
+                if len(alive) == 0:
+                    break
+        return qpos, qvel, sens
+
+    def walk(self, qpos0, qvel0, targets, disturbances=None,
+             until_fall: bool = False) -> np.ndarray:  # fmt: skip
         """Open-loop walks of leg targets ``[B, T, 12]``: ``obs[B, T, 15]``
         (float64); ``disturbances``: one :class:`Disturbance` per walk (or
-        one for all), None for none."""
+        one for all), None for none; ``until_fall``: :meth:`rollout`'s."""
         qpos0, qvel0 = np.asarray(qpos0, np.float64), np.asarray(qvel0, np.float64)
         targets = np.asarray(targets, np.float64)
         b, t = targets.shape[:2]
@@ -435,11 +505,13 @@ class CPhysics:
             )
         ctrl = np.zeros((b, t, self.model.nu))
         ctrl[:, :, self.env.robot.leg_actuator] = targets
-        return self._observe(*self.rollout(qpos0, qvel0, ctrl, dists))
+        return self._observe(*self.rollout(qpos0, qvel0, ctrl, dists, until_fall))
 
-    def run(self, qpos0, qvel0, targets, disturbances=None) -> np.ndarray:
+    def run(self, qpos0, qvel0, targets, disturbances=None,
+            until_fall: bool = False) -> np.ndarray:  # fmt: skip
         """:meth:`walk` in float32 (what JAX receives)."""
-        return self.walk(qpos0, qvel0, targets, disturbances).astype(np.float32)
+        obs = self.walk(qpos0, qvel0, targets, disturbances, until_fall)
+        return obs.astype(np.float32)
 
     def __call__(self, qpos0, qvel0, targets):
         """The open-loop host callback: any leading batch dims (a sweep's vmap)."""
@@ -473,7 +545,7 @@ class CPhysics:
                 sens[i] = d.sensordata
         return state, self._senses(sens)
 
-    def step(self, state, q_leg, disturbances=None):
+    def step(self, state, q_leg, disturbances=None, skip=None):
         """One control cycle of leg targets ``q_leg[B, 12]`` (arms at 0) from
         integration states ``state[B, n]``: ``(state, obs[B, 15], senses[B, 9])``.
 
@@ -484,7 +556,9 @@ class CPhysics:
         walks. ``disturbances`` (one per walk, or None): each walk's model
         copy, and its push set in ``xfrc_applied`` before every physics step
         (the steps of :meth:`rollout`'s push); the latency and IMU noise are
-        the caller's (:func:`closed_loop`)."""
+        the caller's (:func:`closed_loop`). ``skip`` (bool ``[B]``, or None):
+        walks not stepped: their state comes back as it went in, their
+        observation and senses are left to the caller."""
         b = len(state)
         m, n_sub = self.model, self.env.config.n_substeps
         if b == 0:  # no walk (a mujoco.batch holds at least one)
@@ -499,8 +573,11 @@ class CPhysics:
             st.batch.state[:] = state
             st.ctrl[:] = 0.0
             st.ctrl[:, self.env.robot.leg_actuator] = q_leg
-            if pushes is None:
-                st.batch.step(nstep=n_sub)
+            ids = None if skip is None else np.flatnonzero(~np.asarray(skip))
+            if ids is not None and len(ids) == 0:
+                pass  # every walk skipped
+            elif pushes is None:
+                st.batch.step(ids=ids, nstep=n_sub)
             else:
                 rows, first, last, force = pushes
                 root = int(self.env.robot.root_body)
@@ -508,7 +585,7 @@ class CPhysics:
                     k = np.round(st.time[rows] / m.opt.timestep)
                     on = (first <= k) & (k < last)
                     st.xfrc[rows, root, :3] = np.where(on[:, None], force, 0.0)
-                    st.batch.step(nstep=1)
+                    st.batch.step(ids=ids, nstep=1)
             state, nq = st.batch.state.copy(), m.nq
             qpos, qvel = state[:, 1 : 1 + nq], state[:, 1 + nq : 1 + nq + m.nv]
             obs = self._observe(qpos, qvel, st.sensordata).astype(np.float32)
@@ -692,34 +769,47 @@ def c_first_fall(genes, seconds: float, env_config=None, noise: float = 0.0,
 
 
 def observe_c(cphys: CPhysics, qpos0, qvel0, targets, disturbances=None,
-              draw=None):  # fmt: skip
+              draw=None, until_fall: bool = False):  # fmt: skip
     """Open loop in MuJoCo C from inside jit: ``obs[..., T, 15]``.
     ``disturbances``: a tuple of K, walk ``i`` of the flattened batch taking
     ``disturbances[i % K]`` (the evaluator's genome-major rows), or None;
-    with a traced ``draw``, a host function ``draw -> tuple of K``."""
+    with a traced ``draw``, a host function ``draw -> tuple of K``.
+    ``until_fall``: each walk stops once fallen, its later observations
+    repeating the cycle it was seen fallen (:meth:`CPhysics.rollout`)."""
     shape = jax.ShapeDtypeStruct(targets.shape[:-1] + (N_OBS,), jnp.float32)
-    host = cphys if disturbances is None else _Disturbed(cphys, disturbances)
+    if disturbances is None and not until_fall:
+        host = cphys
+    else:
+        host = _OpenLoop(cphys, disturbances, until_fall)
     args = (qpos0, qvel0, targets) + (() if draw is None else (draw,))
     return jax.pure_callback(host, shape, *args, vmap_method="broadcast_all")
 
 
-class _Disturbed:
-    """The open-loop host callback of :func:`observe_c` with disturbances."""
+class _OpenLoop:
+    """The open-loop host callback of :func:`observe_c` with disturbances or
+    walks that stop at their fall."""
 
-    def __init__(self, cphys: CPhysics, disturbances):
+    def __init__(self, cphys: CPhysics, disturbances, until_fall: bool):
         self.cphys = cphys
-        self.dists = disturbances if callable(disturbances) else tuple(disturbances)
+        self.until_fall = until_fall
+        self.dists = (
+            disturbances
+            if disturbances is None or callable(disturbances)
+            else tuple(disturbances)
+        )
 
     def __call__(self, qpos0, qvel0, targets, draw=None):
         lead, t = targets.shape[:-2], targets.shape[-2]
         targets = np.reshape(targets, (-1, t, targets.shape[-1]))
         dists = self.dists(draw_of(draw)) if draw is not None else self.dists
-        dists = tile_disturbances(dists, len(targets))
+        if dists is not None:
+            dists = tile_disturbances(dists, len(targets))
         out = self.cphys.run(
             np.reshape(qpos0, (-1, qpos0.shape[-1])),
             np.reshape(qvel0, (-1, qvel0.shape[-1])),
             targets,
             dists,
+            self.until_fall,
         )
         return out.reshape(lead + (t, N_OBS))
 
@@ -754,20 +844,33 @@ def _c_start(cphys: CPhysics, qpos0, qvel0):
     return jax.pure_callback(host, shapes, qpos0, qvel0, vmap_method="broadcast_all")
 
 
-def _c_step(cphys: CPhysics, bits, q_leg, disturbances=None, draw=None):
+def _c_step(cphys: CPhysics, bits, q_leg, disturbances=None, draw=None, held=None):
     """``(bits, obs[B, 15], senses[B, 9])``: one cycle from inside jit
     (``disturbances`` a tuple, or with a traced ``draw`` a host function
-    ``draw -> tuple``, as in :func:`observe_c`)."""
+    ``draw -> tuple``, as in :func:`observe_c`). ``held``: ``(down[B],
+    obs[B, 15], senses[B, 9])``: the walks ``down`` are not stepped and give
+    back that observation and those senses (:func:`_c_until_fall`)."""
     b = bits.shape[:-1]
 
-    def host(bits, q, draw=None):
+    def host(bits, q, *rest):
         lead = bits.shape[:-1]
+        rest = list(rest)
+        draw = rest.pop() if len(rest) in (1, 4) else None
         dists = disturbances if draw is None else disturbances(draw_of(draw))
+        skip = None
+        if rest:
+            skip, last_obs, last_senses = (
+                np.reshape(x, (-1, x.shape[-1]) if x.ndim > len(lead) else (-1,))
+                for x in rest
+            )
         state, obs, senses = cphys.step(
             _from_bits(np.reshape(bits, (-1, bits.shape[-1]))),
             np.reshape(q, (-1, q.shape[-1])),
             dists,
+            skip,
         )
+        if skip is not None and skip.any():
+            obs[skip], senses[skip] = last_obs[skip], last_senses[skip]
         return (
             _as_bits(state).reshape(lead + (-1,)),
             obs.reshape(lead + (N_OBS,)),
@@ -779,8 +882,32 @@ def _c_step(cphys: CPhysics, bits, q_leg, disturbances=None, draw=None):
         jax.ShapeDtypeStruct(b + (N_OBS,), jnp.float32),
         jax.ShapeDtypeStruct(b + (N_SENSE,), jnp.float32),
     )
-    args = (bits, q_leg) + (() if draw is None else (draw,))
+    args = (bits, q_leg) + (() if held is None else tuple(held))
+    args = args + (() if draw is None else (draw,))
     return jax.pure_callback(host, shapes, *args, vmap_method="broadcast_all")
+
+
+def _c_until_fall(cphys: CPhysics, env_cfg, bits0, senses0, step):
+    """The closed loop's MuJoCo C physics when walks stop at their fall:
+    ``(phys0, physics)``, whose state carries with the raw bits whether each
+    walk is down and its last observation and senses. A walk is down once
+    :func:`humanoid.fallen` of its float32 observation (the test
+    ``fitness3d.score_walk`` scores with) says so; from the next cycle on it
+    is no longer stepped and repeats that observation, so every cycle up to
+    its first fall is the full walk's bit for bit. ``step(bits, q, held)``
+    is the loop's :func:`_c_step`."""
+    b = senses0.shape[0]
+    phys0 = (bits0, jnp.zeros((b,), bool), jnp.zeros((b, N_OBS), jnp.float32),
+             senses0)  # fmt: skip
+
+    def physics(phys, q):
+        bits, down, last_obs, last_senses = phys
+        bits, obs, senses = step(bits, q, (down, last_obs, last_senses))
+        finite = jnp.all(jnp.isfinite(obs), axis=-1)
+        down = down | humanoid.fallen(obs[:, 4], obs[:, 2], finite, env_cfg)
+        return (bits, down, obs, senses), obs, senses
+
+    return phys0, physics
 
 
 # -- MJX --------------------------------------------------------------------------
@@ -1074,7 +1201,8 @@ def closed_loop(impl: str, env_cfg: humanoid.HumanoidConfig, W, mu, G, qpos0, qv
                 n_steps: int, osc: oscillator.OscillatorParams,
                 disturbances: tuple[Disturbance, ...] | None = None,
                 draw=None, max_latency: int = 0, K=None,
-                commands=None, v_ref: float = command.V_REF):  # fmt: skip
+                commands=None, v_ref: float = command.V_REF,
+                until_fall: bool = False):  # fmt: skip
     """Walks with sensory feedback: ``obs[B, T, 15]`` (module docstring).
 
     Args:
@@ -1098,8 +1226,12 @@ def closed_loop(impl: str, env_cfg: humanoid.HumanoidConfig, W, mu, G, qpos0, qv
       K, commands: steering (``cpgevo.body.steer``): command gains ``[B, 4]``
         and each walk's commands ``[B, T, 2]``; None: no commands.
       v_ref: the neutral speed command of ``commands`` (static).
+      until_fall: MuJoCo C stops stepping a walk once it has fallen, its
+        later observations repeating the fall's (:func:`_c_until_fall`: the
+        same walk up to its first fall, bit for bit); MJX walks on.
     """
     steer = {} if K is None else {"K": K, "commands": commands, "v_ref": v_ref}
+    steer["until_fall"] = until_fall
     with jax.ensure_compile_time_eval():  # built once, outside any trace
         e = env(env_cfg)
         cphys = c_physics(env_cfg) if impl == "c" else None
@@ -1122,7 +1254,13 @@ def closed_loop(impl: str, env_cfg: humanoid.HumanoidConfig, W, mu, G, qpos0, qv
     osc0 = jax.tree.map(
         lambda x: jnp.broadcast_to(x, (b,) + jnp.shape(x)), oscillator.default_state()
     )
-    if impl == "c":
+    if impl == "c" and until_fall:
+        bits0, senses0 = _c_start(cphys, qpos0, qvel0)
+        phys0, physics = _c_until_fall(
+            cphys, env_cfg, bits0, senses0,
+            lambda bits, q, held: _c_step(cphys, bits, q, held=held),
+        )  # fmt: skip
+    elif impl == "c":
         phys0, senses0 = _c_start(cphys, qpos0, qvel0)
 
         def physics(bits, q):
@@ -1157,7 +1295,8 @@ def closed_loop(impl: str, env_cfg: humanoid.HumanoidConfig, W, mu, G, qpos0, qv
 def _disturbed_loop(impl: str, e: humanoid.HumanoidEnv, cphys, env_cfg, W, mu, G,
                     qpos0, qvel0, n_steps: int, osc, dists, draw=None,
                     max_latency: int = 0, K=None, commands=None,
-                    v_ref: float = command.V_REF):  # fmt: skip
+                    v_ref: float = command.V_REF,
+                    until_fall: bool = False):  # fmt: skip
     """:func:`closed_loop` with a :class:`Disturbance` per walk (``dists``
     a tuple of B, or with a traced ``draw`` a host function of it)."""
     b = W.shape[0]
@@ -1175,7 +1314,13 @@ def _disturbed_loop(impl: str, e: humanoid.HumanoidEnv, cphys, env_cfg, W, mu, G
     osc0 = jax.tree.map(
         lambda x: jnp.broadcast_to(x, (b,) + jnp.shape(x)), oscillator.default_state()
     )
-    if impl == "c":
+    if impl == "c" and until_fall:
+        bits0, senses0 = _c_start(cphys, qpos0, qvel0)
+        phys0, physics = _c_until_fall(
+            cphys, env_cfg, bits0, senses0,
+            lambda bits, q, held: _c_step(cphys, bits, q, dists, draw, held),
+        )  # fmt: skip
+    elif impl == "c":
         phys0, senses0 = _c_start(cphys, qpos0, qvel0)
 
         def physics(phys, q):
