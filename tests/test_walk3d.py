@@ -375,6 +375,23 @@ def test_imu_noise_reaches_the_feedback_only(ec, genes3d):
     assert np.max(np.abs(walk(G, noisy) - walk(G, None))) > 1e-5
 
 
+def assert_same_scores(ec, full, cut):
+    """``fitness3d.score_walk`` of every walk of ``full`` and ``cut`` (obs
+    ``[B, T, 15]``): fitness and terms equal to the bit."""
+    t = full.shape[1]
+    ph = physics.PhysicsConfig(kind="3d", seconds=t * walk3d.DT, starts=len(full))
+    fcfg, params = fitness.default_config(), fitness.default_params()
+    robot = walk3d.env(ec).robot
+
+    def score(obs):
+        return jax.vmap(
+            lambda o: fitness3d.score_walk(o, params, fcfg, ph, ec, robot)
+        )(jnp.asarray(obs))
+
+    for a, b in zip(score(full), score(cut), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
 def test_walks_that_stop_at_their_fall_score_as_the_full_walks(ec, genes3d):
     """``until_fall``: each walk stops once fallen (a chunk of cycles after
     its fall at most); up to its first fall it is the full walk bit for bit,
@@ -402,16 +419,7 @@ def test_walks_that_stop_at_their_fall_score_as_the_full_walks(ec, genes3d):
         stop = f + walk3d.FALL_CHUNK  # the chunk that saw the fall, at most
         assert np.all(cut[i, stop:] == cut[i, stop - 1]), "it walked on"
         assert not np.array_equal(cut[i], full[i])
-    ph = physics.PhysicsConfig(kind="3d", seconds=t * walk3d.DT, starts=4)
-    fcfg, params = fitness.default_config(), fitness.default_params()
-
-    def score(obs):
-        return jax.vmap(
-            lambda o: fitness3d.score_walk(o, params, fcfg, ph, ec, env.robot)
-        )(jnp.asarray(obs))
-
-    for a, b in zip(score(full), score(cut), strict=True):
-        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert_same_scores(ec, full, cut)
 
 
 @pytest.mark.parametrize("disturbed", [False, True])
@@ -423,7 +431,6 @@ def test_closed_loop_walks_that_stop_at_their_fall_score_the_same(
     walk is the full walk bit for bit, and every score is the same. Three
     walks with a roll gain, two of them shoved over (one heavier: a model
     copy) when ``disturbed``, else by their start; the full loop walks on."""
-    env = walk3d.env(ec)
     t = 90
     qpos, qvel = _starts(ec, 3)
     qpos, qvel = qpos.astype(np.float32), qvel.astype(np.float32)
@@ -456,13 +463,4 @@ def test_closed_loop_walks_that_stop_at_their_fall_score_the_same(
         f = first[i]
         np.testing.assert_array_equal(cut[i, : f + 1], full[i, : f + 1])
         assert np.all(cut[i, f:] == cut[i, f]) and not np.array_equal(cut[i], full[i])
-    ph = physics.PhysicsConfig(kind="3d", seconds=t * walk3d.DT, starts=3)
-    fcfg, params = fitness.default_config(), fitness.default_params()
-
-    def score(obs):
-        return jax.vmap(
-            lambda o: fitness3d.score_walk(o, params, fcfg, ph, ec, env.robot)
-        )(jnp.asarray(obs))
-
-    for a, b in zip(score(full), score(cut), strict=True):
-        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert_same_scores(ec, full, cut)
