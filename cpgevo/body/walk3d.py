@@ -573,7 +573,9 @@ class CPhysics:
             st.batch.state[:] = state
             st.ctrl[:] = 0.0
             st.ctrl[:, self.env.robot.leg_actuator] = q_leg
-            ids = None if skip is None else np.flatnonzero(~np.asarray(skip))
+            ids = None  # every walk (a list of all of them steps slower)
+            if skip is not None and np.any(skip):
+                ids = np.flatnonzero(~np.asarray(skip))
             if ids is not None and len(ids) == 0:
                 pass  # every walk skipped
             elif pushes is None:
@@ -854,7 +856,7 @@ def _c_step(cphys: CPhysics, bits, q_leg, disturbances=None, draw=None, held=Non
 
     def host(bits, q, *rest):
         lead = bits.shape[:-1]
-        rest = list(rest)
+        rest = [np.asarray(x) for x in rest]  # NumPy: no JAX ops per cycle
         draw = rest.pop() if len(rest) in (1, 4) else None
         dists = disturbances if draw is None else disturbances(draw_of(draw))
         skip = None
