@@ -464,3 +464,18 @@ def test_closed_loop_walks_that_stop_at_their_fall_score_the_same(
         np.testing.assert_array_equal(cut[i, : f + 1], full[i, : f + 1])
         assert np.all(cut[i, f:] == cut[i, f]) and not np.array_equal(cut[i], full[i])
     assert_same_scores(ec, full, cut)
+
+
+def test_host_walks_that_stop_at_their_fall_score_the_same(ec, genes3d):
+    """``c_first_fall(until_fall=True)`` (the check's and walk_check's open
+    loop): the same first falls, distances and flags in float64, two of
+    the four walks shoved over."""
+    shove = walk3d.Disturbance(push=6.0, push_angle=-np.pi / 2, push_start=0.3)
+    dists = [walk3d.Disturbance(), shove, walk3d.Disturbance(), shove]
+    genes = np.repeat(genes3d[None, : genome.N_GENES], 4, axis=0)
+    a = walk3d.c_first_fall(genes, 1.5, ec, 0.02, 4, disturbances=dists)
+    b = walk3d.c_first_fall(genes, 1.5, ec, 0.02, 4, disturbances=dists,
+                            until_fall=True)  # fmt: skip
+    assert a["fell"].tolist() == [False, True, False, True]
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)

@@ -182,7 +182,8 @@ def run_check(
         g = np.repeat(genes[None], n, 0)
         s = group_seed(seed, group)
         return walk3d.c_first_fall(
-            g, seconds, cfg, noise, s, fb=fb, disturbances=dists, obs_out=obs_out
+            g, seconds, cfg, noise, s, fb=fb, disturbances=dists, obs_out=obs_out,
+            until_fall=obs_out is None,  # a kept walk (the video) walks on
         )
 
     out = {

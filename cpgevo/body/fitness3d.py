@@ -412,9 +412,9 @@ def check_walk(
     cfg = env_config(fconfig)
     genes = np.asarray(genes, np.float32).reshape(1, -1)
     fb = fb if fb is not None and fb.on else None  # None: the open loop
-    stand = walk3d.c_first_fall(genes, standing_s, cfg, fb=fb)
+    stand = walk3d.c_first_fall(genes, standing_s, cfg, fb=fb, until_fall=True)
     pert = walk3d.c_first_fall(np.repeat(genes, n_perturbed, 0), perturbed_s, cfg,
-                               noise, seed, fb=fb)  # fmt: skip
+                               noise, seed, fb=fb, until_fall=True)  # fmt: skip
     up = ~pert["fell"]
     speed = pert["forward_m"] / pert["first_fall_s"]
     return {

@@ -714,17 +714,20 @@ def first_fall(obs, qpos0, cfg: humanoid.HumanoidConfig) -> dict:
 
 
 def c_walk(env: humanoid.HumanoidEnv, targets, noise: float = 0.0, seed: int = 0,
-           disturbances=None, obs_out: list | None = None):  # fmt: skip
+           disturbances=None, obs_out: list | None = None,
+           until_fall: bool = False):  # fmt: skip
     """MuJoCo C walks (float64) of leg servo targets ``targets[N, T, 12]``
     (arms at 0) from the ``stand`` keyframe plus, with ``noise > 0``, that
     many rad of Gaussian noise on every joint (``humanoid.starts``' per-start
     streams from ``seed``), each with its :class:`Disturbance`
     (``disturbances``: N, one, or None), scored up to the first fall
     (:func:`first_fall`). ``obs_out``: a list that receives the walks' obs.
+    ``until_fall``: a walk stops once fallen (:meth:`CPhysics.rollout`; the
+    same score: the float32 test with its margin implies this float64 one).
     """
     targets = np.asarray(targets, np.float64)
     qpos0, qvel0 = humanoid.starts(env.robot, len(targets), noise, seed=seed)
-    obs = c_physics(env.config).walk(qpos0, qvel0, targets, disturbances)
+    obs = c_physics(env.config).walk(qpos0, qvel0, targets, disturbances, until_fall)
     if obs_out is not None:
         obs_out.append(obs)
     return first_fall(obs, qpos0, env.config)
@@ -732,12 +735,14 @@ def c_walk(env: humanoid.HumanoidEnv, targets, noise: float = 0.0, seed: int = 0
 
 def c_first_fall(genes, seconds: float, env_config=None, noise: float = 0.0,
                  seed: int = 0, fb=None, disturbances=None,
-                 obs_out: list | None = None) -> dict:  # fmt: skip
+                 obs_out: list | None = None,
+                 until_fall: bool = False) -> dict:  # fmt: skip
     """Genomes ``genes[N, 53]`` walking ``seconds`` in MuJoCo C (float64),
     arms at 0, from the starts of :func:`c_walk`, each with its
     :class:`Disturbance` (``disturbances``: N, one, or None), scored up to the
     first fall (what :func:`first_fall` returns; ``obs_out``, a list,
-    receives the walks' obs).
+    receives the walks' obs). ``until_fall``: the open loop's walks stop
+    once fallen (:func:`c_walk`; the same result); the closed loop walks on.
 
     With feedback ``fb`` (a ``feedback.FeedbackConfig``, every gain set) the
     walks run closed-loop
@@ -749,7 +754,7 @@ def c_first_fall(genes, seconds: float, env_config=None, noise: float = 0.0,
     t = n_steps(seconds)
     if fb is None or not fb.on:
         return c_walk(e, servo_targets(e, genes, t), noise, seed, disturbances,
-                      obs_out)  # fmt: skip
+                      obs_out, until_fall)  # fmt: skip
     r = e.robot
     n = len(genes)
     qpos, qvel = humanoid.starts(r, n, noise, seed=seed)
