@@ -226,6 +226,13 @@ def summary_table(results: dict) -> list[str]:
                 f"steps/s | mujoco.rollout {row['rollout']:,.0f} "
                 f"| {row[key] / row['rollout']:.2f}x |"
             )
+    for row in (r for r in rows3 if "falling_stop" in r):
+        out.append(
+            f"| half the walks falling, stopped at the fall (MuJoCo C), "
+            f"{row['batch']} robots | {row['falling_stop']:,.0f} control steps/s "
+            f"| full walks {row['falling_full']:,.0f} "
+            f"| {row['falling_stop'] / row['falling_full']:.2f}x |"
+        )
     sc = results.get("scaling", {})
     if "result" in sc:
         r = sc["result"]

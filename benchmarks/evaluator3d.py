@@ -21,6 +21,10 @@ warm-up:
   between columns; a pair sees the same);
 * ``evaluator MJX``: the evaluator with ``impl = "mjx"`` (MJX, float32),
   the GPU path, fewer repeats;
+* ``half falling``: ``CPhysics.run`` of the walking targets with every
+  other robot thrown over at the start, full walks against walks that stop
+  at their fall (``until_fall``, the evaluator's), so their ratio is what
+  stopping at the fall saves;
 * ``disturbed``: the C evaluator with every ``[physics]`` disturbance on
   (pushes of up to 2 N*s, mass, friction and stiffness +-20 %, up to one
   cycle of latency, a slope of up to 0.05 rad; ``fitness3d.disturbances``):
@@ -123,6 +127,18 @@ def measure(batches=(1, 16, 64, 256), n_steps=100, repeats=3, mjx=True,
             jax.block_until_ready(compiled(gd))
             t = _median(lambda c=compiled: c(gd), repeats)  # noqa: B023
             row["disturbed_c"] = b * n_steps / t
+        if not closed_only:  # half the walks thrown over at the start
+            v_fall = v0.copy()
+            v_fall[::2, 1] = 3.0  # m/s sideways: down within half a second
+            tg = np.broadcast_to(targets1, (b,) + targets1.shape)
+            runs = {
+                u: functools.partial(cphys.run, q0, v_fall, tg, None, u)
+                for u in (False, True)
+            }
+            t_full = _median(runs[False], repeats)
+            t_stop = _median(runs[True], repeats)
+            row["falling_full"] = b * n_steps / t_full
+            row["falling_stop"] = b * n_steps / t_stop
         row["threads"] = cphys.threads
         rows.append(row)
         print(json.dumps(row), flush=True)
@@ -152,6 +168,7 @@ def markdown(result: dict) -> str:
             return " - | - |"
         return f" {r[key]:,.0f} | {r[key] / r['rollout']:.2f} |"
 
+    falling = "falling_stop" in rows[0]
     lines = [
         "3-D evaluator (cpgevo.body.fitness3d), a walking gait (the 3-D fixture), "
         f"{rows[0]['steps']} control steps, {rows[0]['threads']} threads. Control "
@@ -162,11 +179,14 @@ def markdown(result: dict) -> str:
         "| closed / rollout | disturbed C | disturbed / rollout |"
         + (" evaluator MJX | MJX / rollout |" if mjx else "")
         + " compile C (s) |"
-        + (" compile MJX (s) |" if mjx else ""),
+        + (" compile MJX (s) |" if mjx else "")
+        + (" half falling: full walks | stopped at the fall | speed-up |"
+           if falling else ""),  # fmt: skip
         "| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"
         + (" ---: | ---: |" if mjx else "")
         + " ---: |"
-        + (" ---: |" if mjx else ""),
+        + (" ---: |" if mjx else "")
+        + (" ---: | ---: | ---: |" if falling else ""),
     ]
     for r in rows:
         base = r["rollout"]
@@ -180,7 +200,21 @@ def markdown(result: dict) -> str:
         line += f" {r['compile_c_s']:.1f} |" if "compile_c_s" in r else " - |"
         if mjx:
             line += f" {r['compile_mjx_s']:.1f} |"
+        if falling:
+            line += (
+                f" {r['falling_full']:,.0f} | {r['falling_stop']:,.0f} | "
+                f"{r['falling_stop'] / r['falling_full']:.2f}x |"
+            )
         lines.append(line)
+    if falling:
+        lines += [
+            "",
+            "Half falling: `CPhysics.run` of the same targets with every other "
+            "robot thrown sideways at 3 m/s at the start (down within half a "
+            "second), full walks against walks that stop at their fall "
+            "(`until_fall`, what the evaluator does), control steps/s of the "
+            "nominal length.",
+        ]
     return "\n".join(lines)
 
 
