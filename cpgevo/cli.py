@@ -958,13 +958,11 @@ def _add_steer(sub):
     p.add_argument(
         "--square-starts",
         type=int,
-        default=8,
         help="--targets: the square's perturbed starts (8; 0 skips the square)",
     )
     p.add_argument(
         "--push",
         type=float,
-        default=0.0,
         help="--targets: push every robot once, N*s sideways for 0.1 s, "
         "7.5-7.8 s into its walk, left and right in turn (0)",
     )
@@ -991,7 +989,7 @@ def _cmd_steer(args):
     if args.targets:
         return _steer_targets(args, loops)
     for name in ("square_starts", "push"):
-        if getattr(args, name) != _STEER_DEFAULTS[name]:
+        if getattr(args, name) is not None:
             raise ConfigError(f"--{name.replace('_', '-')} goes with --targets")
     args.starts = 0 if args.starts is None else args.starts
     common = {
@@ -1035,9 +1033,6 @@ def _cmd_steer(args):
     return 0
 
 
-_STEER_DEFAULTS = {"square_starts": 8, "push": 0.0}
-
-
 def _steer_targets(args, loops: bool):
     from cpgevo.analysis import steer_targets
 
@@ -1048,11 +1043,14 @@ def _steer_targets(args, loops: bool):
             "(speeds 0.05-0.20 m/s, yaw rates -0.3..0.3 rad/s)"
         )
     loop = {"track_turn": loops, "track_speed": loops}
+    given = {  # the rest: steer_targets.evaluate's defaults
+        k: getattr(args, k)
+        for k in ("starts", "square_starts", "push")
+        if getattr(args, k) is not None
+    }
     rec, paths = steer_targets.evaluate_run(
-        args.dir, out=args.out, starts=32 if args.starts is None else args.starts,
-        square_starts=args.square_starts, seconds=args.seconds, noise=args.noise,
-        seed=args.seed, push=args.push, loops=loop, log=_log,
-        **_robot_args(args),
+        args.dir, out=args.out, seconds=args.seconds, noise=args.noise,
+        seed=args.seed, loops=loop, log=_log, **given, **_robot_args(args),
     )  # fmt: skip
     print(steer_targets.table(rec))
     print(f"cpgevo steer: targets in {rec['wall_s']:.0f} s")

@@ -417,7 +417,7 @@ class CPhysics:
                 ctrl = np.concatenate([ctrl, xfrc], axis=-1)
                 spec = spec | mujoco.mjtState.mjSTATE_XFRC_APPLIED
         if until_fall:
-            return self._rollout_until_fall(qpos0, qvel0, ctrl, models, spec, t)
+            return self._rollout_until_fall(qpos0, qvel0, ctrl, dists, spec, t)
         with self._lock:  # one rollout at a time on the pool and its datas
             state0 = self.initial_state(qpos0, qvel0)
             if self._pool is None:
@@ -431,7 +431,7 @@ class CPhysics:
         qvel = state[..., 1 + m.nq : 1 + m.nq + m.nv]
         return qpos, qvel, sens
 
-    def _rollout_until_fall(self, qpos0, qvel0, ctrl, models, spec, t: int):
+    def _rollout_until_fall(self, qpos0, qvel0, ctrl, dists, spec, t: int):
         """:meth:`rollout` in chunks of :data:`FALL_CHUNK` cycles on a
         ``mujoco.batch.Batch`` (the closed loop's rows, which carry the
         solver's warm start: the same steps as ``mujoco.rollout``'s, bit for
@@ -452,13 +452,7 @@ class CPhysics:
         cfg = self.env.config
         with self._lock:
             st = self._stepper(b)
-            if models is m or all(mi is m for mi in models):
-                models = None
-            else:
-                models = tuple(models)
-            if st.models is not models:
-                st.batch.set_models(models)
-                st.models = models
+            st.use_models(self._plan(dists, b)[0])  # the pushes are in ctrl
             st.batch.state[:] = state0
             alive = np.arange(b)
             for c0 in range(0, t, FALL_CHUNK):
@@ -567,9 +561,7 @@ class CPhysics:
         with self._lock:  # one call at a time on a batch and its rows
             st = self._stepper(b)
             models, pushes = self._plan(disturbances, b)
-            if st.models is not models:
-                st.batch.set_models(models)
-                st.models = models
+            st.use_models(models)
             st.batch.state[:] = state
             st.ctrl[:] = 0.0
             st.ctrl[:, self.env.robot.leg_actuator] = q_leg
@@ -644,6 +636,13 @@ class _Stepper:
         bt = self.batch
         self.ctrl, self.time = bt.bind("ctrl"), bt.bind("time")
         self.xfrc, self.sensordata = bt.bind("xfrc_applied"), bt.bind("sensordata")
+
+    def use_models(self, models: tuple | None) -> None:
+        """Give the batch a model per walk (None: the one model), unless it
+        has them already (``CPhysics._plan`` keeps the tuple per set)."""
+        if self.models is not models:
+            self.batch.set_models(models)
+            self.models = models
 
 
 @functools.lru_cache(maxsize=8)
@@ -892,6 +891,26 @@ def _c_step(cphys: CPhysics, bits, q_leg, disturbances=None, draw=None, held=Non
     args = (bits, q_leg) + (() if held is None else tuple(held))
     args = args + (() if draw is None else (draw,))
     return jax.pure_callback(host, shapes, *args, vmap_method="broadcast_all")
+
+
+def _c_loop_physics(cphys: CPhysics, env_cfg, qpos0, qvel0, until_fall: bool,
+                    disturbances=None, draw=None):  # fmt: skip
+    """``(phys0, senses0, physics)`` of a closed loop in MuJoCo C:
+    ``physics(phys, q) -> (phys, obs, senses)`` one cycle (:func:`_c_step`
+    with ``disturbances`` and ``draw``), its state the raw bits, or with
+    ``until_fall`` the state of :func:`_c_until_fall`."""
+    bits0, senses0 = _c_start(cphys, qpos0, qvel0)
+    if until_fall:
+        phys0, physics = _c_until_fall(
+            cphys, env_cfg, bits0, senses0,
+            lambda bits, q, held: _c_step(cphys, bits, q, disturbances, draw, held),
+        )  # fmt: skip
+        return phys0, senses0, physics
+
+    def physics(bits, q):
+        return _c_step(cphys, bits, q, disturbances, draw)
+
+    return bits0, senses0, physics
 
 
 def _c_until_fall(cphys: CPhysics, env_cfg, bits0, senses0, step):
@@ -1238,7 +1257,6 @@ def closed_loop(impl: str, env_cfg: humanoid.HumanoidConfig, W, mu, G, qpos0, qv
         same walk up to its first fall, bit for bit); MJX walks on.
     """
     steer = {} if K is None else {"K": K, "commands": commands, "v_ref": v_ref}
-    steer["until_fall"] = until_fall
     with jax.ensure_compile_time_eval():  # built once, outside any trace
         e = env(env_cfg)
         cphys = c_physics(env_cfg) if impl == "c" else None
@@ -1250,28 +1268,22 @@ def closed_loop(impl: str, env_cfg: humanoid.HumanoidConfig, W, mu, G, qpos0, qv
 
         return _disturbed_loop(impl, e, cphys, env_cfg, W, mu, G, qpos0, qvel0,
                                n_steps, osc, dists_of, draw, max_latency,
-                               **steer)  # fmt: skip
+                               until_fall=until_fall, **steer)  # fmt: skip
     dists = _as_disturbances(disturbances, b)
     if dists is not None:
         return _disturbed_loop(impl, e, cphys, env_cfg, W, mu, G, qpos0, qvel0,
-                               n_steps, osc, dists, **steer)  # fmt: skip
+                               n_steps, osc, dists, until_fall=until_fall,
+                               **steer)  # fmt: skip
 
     cycle = functools.partial(feedback_step, osc, env_cfg.reading, e.feet, v_ref=v_ref)
 
     osc0 = jax.tree.map(
         lambda x: jnp.broadcast_to(x, (b,) + jnp.shape(x)), oscillator.default_state()
     )
-    if impl == "c" and until_fall:
-        bits0, senses0 = _c_start(cphys, qpos0, qvel0)
-        phys0, physics = _c_until_fall(
-            cphys, env_cfg, bits0, senses0,
-            lambda bits, q, held: _c_step(cphys, bits, q, held=held),
-        )  # fmt: skip
-    elif impl == "c":
-        phys0, senses0 = _c_start(cphys, qpos0, qvel0)
-
-        def physics(bits, q):
-            return _c_step(cphys, bits, q)
+    if impl == "c":
+        phys0, senses0, physics = _c_loop_physics(
+            cphys, env_cfg, qpos0, qvel0, until_fall
+        )
     else:
 
         def start_one(qp, qv):
@@ -1321,17 +1333,10 @@ def _disturbed_loop(impl: str, e: humanoid.HumanoidEnv, cphys, env_cfg, W, mu, G
     osc0 = jax.tree.map(
         lambda x: jnp.broadcast_to(x, (b,) + jnp.shape(x)), oscillator.default_state()
     )
-    if impl == "c" and until_fall:
-        bits0, senses0 = _c_start(cphys, qpos0, qvel0)
-        phys0, physics = _c_until_fall(
-            cphys, env_cfg, bits0, senses0,
-            lambda bits, q, held: _c_step(cphys, bits, q, dists, draw, held),
-        )  # fmt: skip
-    elif impl == "c":
-        phys0, senses0 = _c_start(cphys, qpos0, qvel0)
-
-        def physics(phys, q):
-            return _c_step(cphys, phys, q, dists, draw)
+    if impl == "c":
+        phys0, senses0, physics = _c_loop_physics(
+            cphys, env_cfg, qpos0, qvel0, until_fall, dists, draw
+        )
     else:
         if draw is None:
             fields, push, _ = mjx_disturbances(e, dists)
