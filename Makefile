@@ -23,11 +23,12 @@ $(STAMP): pyproject.toml
 
 setup: $(STAMP)
 
-# The planar search (the paper's method, quick preset), then a short 3-D stage
-# seeded from its population (beyond the paper: docs/results.md).
+# The planar search (the paper's method, quick preset, started afresh while
+# its best barely walks in the plane), then a short 3-D stage seeded from its
+# population (beyond the paper: docs/results.md).
 run: $(STAMP)
 	@d=runs/quick-$$(date +%Y%m%d-%H%M%S); \
-	$(BIN)/cpgevo evolve --preset quick --out $$d/planar && \
+	$(BIN)/cpgevo evolve --preset quick_restart --out $$d/planar && \
 	$(BIN)/cpgevo evolve --preset cma3d --init-from $$d/planar --out $$d/3d
 
 # Two pytest-xdist workers, a test file each at a time (its module-scoped

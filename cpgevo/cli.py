@@ -229,7 +229,7 @@ def _add_evolve(sub):
     )
     p.add_argument(
         "--preset",
-        choices=("paper", "quick", "fast", "quick3d", "cma3d"),
+        choices=("paper", "quick", "quick_restart", "fast", "quick3d", "cma3d"),
         default=None,
         help="starting settings (default: the config file's preset, else quick)",
     )

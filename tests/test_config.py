@@ -1,5 +1,7 @@
 """Config presets, TOML loading and validation, diffs, and the CLI's user errors."""
 
+import subprocess
+import sys
 import tomllib
 
 import pytest
@@ -261,3 +263,31 @@ def test_clearance_beyond_the_standing_gap_is_refused_before_the_run():
         config.from_dict({"preset": "quick", "fitness": {"foot_clearance": 0.03}})
     ok = config.from_dict({"preset": "quick", "fitness": {"foot_clearance": 0.02}})
     assert ok.fitness.foot_clearance == 0.02
+
+
+def test_quick_restart_is_quick_with_planar_restarts():
+    """`make run`'s planar stage: the quick preset, plus a fresh population at
+    each 500th generation while the best barely walks (< 0.1 d_v)."""
+    a, b = config.to_dict(config.preset("quick")), config.to_dict(
+        config.preset("quick_restart")
+    )
+    ev_a, ev_b = a.pop("evolution"), b.pop("evolution")
+    assert {k: v for k, v in a.items() if k != "preset"} == {
+        k: v for k, v in b.items() if k != "preset"
+    }
+    assert {k for k in ev_a if ev_a[k] != ev_b[k]} == {"restart_below", "restart_after"}
+    assert (ev_b["restart_below"], ev_b["restart_after"]) == (0.1, 500)
+    assert ev_a["restart_below"] == 0  # quick itself never restarts
+
+
+def test_print_config_of_a_3d_preset_is_toml_in_a_fresh_process():
+    """A 3-D preset's config imports MJX, which prints a line on stdout where
+    its optional warp backend is absent: that line goes to stderr, so the
+    printed config is TOML as it stands (``cpgevo evolve ... --print-config >
+    F.toml``)."""
+    out = subprocess.run(
+        [sys.executable, "-m", "cpgevo.cli", "evolve", "--preset", "cma3d",
+         "--print-config"],  # fmt: skip
+        capture_output=True, text=True, check=True, timeout=300,
+    ).stdout
+    assert tomllib.loads(out)["preset"] == "cma3d"

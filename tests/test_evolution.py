@@ -499,3 +499,84 @@ def test_walks_too_big_name_the_physics_setting(tmp_path, monkeypatch):
         evolution.evolve(big, tmp_path / "r", progress=False, evaluator=toy9)
     assert "evolution.population" not in str(e.value)
     assert not (tmp_path / "r").exists()
+
+
+# --- a planar run that starts afresh while its best barely walks ---------------
+
+
+def restarting(below=1.0, after=10, **overrides):
+    """restart_below = 1: every best "barely walks" (mean |d_v - speed| >= 0
+    d_v), so the run starts afresh at each multiple of ``after``."""
+    ev = {"restart_below": below, "restart_after": after}
+    return tiny(evolution={**ev, **overrides.pop("evolution", {})}, **overrides)
+
+
+def test_stands_in_plane_reads_the_best_rows_speed_error():
+    cfg = restarting(below=0.1)
+    i = cfg.term_names.index("speed_error")
+    fit = np.array([[0.3, 0.1, 0.2], [0.1, 0.3, 0.2]], np.float32)  # 2 runs
+    terms = np.zeros((2, 3, len(cfg.term_names)), np.float32)
+    terms[:, :, i] = [[0.0, 0.095, 0.0], [0.089, 0.2, 0.2]]
+    got = evolution._stands_in_plane(fit, terms, np.float32([0.1, 0.1]), cfg)
+    assert list(np.asarray(got)) == [True, False]  # 0.095 >= 0.09 > 0.089
+    one = evolution._stands_in_plane(fit[1], terms[1], np.float32(0.1), cfg)
+    assert not bool(one)
+
+
+def test_a_planar_run_starts_afresh_at_each_check_while_its_best_stands(tmp_path):
+    """Checks at generations 10 and 20 (restart_after), each restarting with a
+    new random population and saying so in one line; up to the first check
+    the run is the run without restarts, line for line."""
+    lines = []
+    evolution.evolve(restarting(), tmp_path / "on", progress=False, evaluator=toy,
+                     log=lines.append)  # fmt: skip
+    run(tiny(), tmp_path / "off")
+    notes = [s for s in lines if "starts afresh" in s]
+    assert [s.split("generation ")[1].split(":")[0] for s in notes] == ["10", "20"]
+    assert all("\n" not in s and "barely walks in the plane" in s for s in notes)
+    a = (tmp_path / "on" / "metrics.jsonl").read_text().splitlines()
+    b = (tmp_path / "off" / "metrics.jsonl").read_text().splitlines()
+    assert a[:3] == b[:3] and a[3] != b[3]  # lines at generations 0, 5, 10; 15
+    on, off = final_state(tmp_path / "on"), final_state(tmp_path / "off")
+    assert int(on["generation"]) == 30
+    assert not np.array_equal(on["genes"], off["genes"])
+    # The population after the check at 10 is a new draw, walked afresh.
+    rows = runfolder.read_metrics(tmp_path / "on" / "metrics.jsonl")
+    assert rows[3]["mean"] != pytest.approx(rows[2]["mean"], rel=0.01)
+
+
+def test_a_planar_run_without_a_check_due_is_the_plain_run(tmp_path):
+    """restart_after beyond the run: no check, the same states and metrics
+    as without restart_below, bit for bit (the chunks are planned the same)."""
+    run(restarting(after=1000), tmp_path / "a")
+    run(tiny(), tmp_path / "b")
+    assert_same_run(tmp_path / "a", tmp_path / "b")
+
+
+@pytest.mark.parametrize("until", [10, 13])
+def test_a_resumed_restarting_planar_run_equals_uninterrupted(tmp_path, until):
+    """Stopped at a check (before its restart) or between two, and resumed."""
+    run(restarting(), tmp_path / "a")
+    assert run(restarting(), tmp_path / "b", until=until).status == "stopped"
+    assert again(tmp_path / "b").status == "finished"
+    assert_same_run(tmp_path / "a", tmp_path / "b")
+
+
+def test_a_restarting_sweep_equals_its_single_runs(tmp_path):
+    """A sweep of two restarting runs (the restart chosen per run inside one
+    vmapped chunk) gives each run's single-run result, and a line per run."""
+    base = restarting()
+    sw = config.sweep_from_dict(
+        base, {"runs": [{"name": "a"}, {"name": "b", "seed": 7}]}
+    )
+    lines = []
+    evolution.run_sweep(sw, tmp_path / "s", progress=False, evaluator=toy,
+                        log=lines.append)  # fmt: skip
+    assert sum("starts afresh" in s for s in lines) == 4  # 2 runs x 2 checks
+    for r in sw.runs:
+        single = tmp_path / r.name
+        run(restarting(evolution={"seed": r.seed}), single)
+        a = json.loads((single / "best.json").read_text())
+        b = json.loads((tmp_path / "s" / "runs" / r.name / "best.json").read_text())
+        np.testing.assert_allclose(a["genes"], b["genes"], rtol=0, atol=1e-6)
+        assert a["fitness"] == pytest.approx(b["fitness"], rel=1e-6)

@@ -217,6 +217,17 @@ def test_restarts_need_fresh_draws():
     assert "\n" not in str(e.value)
 
 
+@pytest.mark.parametrize(
+    "strategy, match",
+    [("ssga", "needs a strategy whose step size adapts"), ("open_es", "not 'open_es'")],
+)
+def test_3d_restarts_need_an_adapting_step_size(strategy, match):
+    with pytest.raises(ConfigError, match=match) as e:
+        config.from_dict({"preset": "cma3d", "evolution": {
+            "restart_below": 0.3, "strategy": strategy}})  # fmt: skip
+    assert "\n" not in str(e.value)
+
+
 def test_redrawn_sweep_runs(tmp_path):
     sweep = config.sweep_from_dict(
         tiny(hall_of_fame=2),

@@ -43,7 +43,9 @@ frame quaternion as intrinsic z-y-x angles (yaw does not enter).
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import sys
 from collections.abc import Callable
 from functools import partial
 
@@ -51,7 +53,11 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-from mujoco import mjx
+
+with contextlib.redirect_stdout(sys.stderr):
+    # Without its optional warp backend MJX prints "Failed to import warp"
+    # on stdout, which is cpgevo's output (`--print-config`'s TOML).
+    from mujoco import mjx
 
 from cpgevo.body import feedback
 from cpgevo.cpg import gait, genome, oscillator

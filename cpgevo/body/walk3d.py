@@ -81,13 +81,14 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 from mujoco import batch as mj_batch
-from mujoco import mjx
 from mujoco import rollout as mj_rollout
 
-from cpgevo.body import feedback, humanoid
+from cpgevo.body import feedback, humanoid  # humanoid imports mjx quietly
 from cpgevo.cpg import command, genome, oscillator
 from cpgevo.cpg.controller import Controller
 from cpgevo.errors import ConfigError
+
+mjx = humanoid.mjx
 
 # Observation layout per control step (both physics).
 OBS = ("x", "y", "z", "vx", "upright", "com_x", "com_y", "com_z",

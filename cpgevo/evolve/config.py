@@ -7,7 +7,7 @@ run folder's ``config.json`` and compared on resume.
 
 TOML layout (every section and key optional; values override the preset)::
 
-    preset = "quick"            # paper | quick | fast
+    preset = "quick"            # paper | quick | quick_restart | fast | ...
     [evolution]                 # population, generations, children, alpha, ...
     [run]                       # checkpoint_every, keep_checkpoints, chunk, ...
     [bounds]                    # weight_min, weight_max, gain_min, gain_max
@@ -37,7 +37,7 @@ from typing import Any
 
 from cpgevo.errors import ConfigError, InputFileError, MissingPathError
 
-PRESETS = ("paper", "quick", "fast", "quick3d", "cma3d")
+PRESETS = ("paper", "quick", "quick_restart", "fast", "quick3d", "cma3d")
 N_TERMS = 6  # cpgevo.planar.fitness.TERM_NAMES: Eq. (13)'s five and the ZMP term
 
 
@@ -84,20 +84,25 @@ class EvolutionConfig:
         sigma: a strategy's initial step size, in units of each gene's range
             (the search runs in genes normalised to [0, 1]); > 0. Not used by
             the SSGA.
-        restart_below: a strategy's restarts (beyond the paper; 0, the
-            default, for none): at the start of each block of fresh draws
-            (``[physics] redraw_every``) a run whose best walks slower than
-            this fraction of ``fitness_params.desired_speed`` on its draw,
-            ``restart_after`` generations or more since the strategy began,
-            starts the strategy afresh with step size ``restart_sigma``; the
-            archive stays (docs/evolution.md, "Restarts"). In [0, 1]; needs
-            a 3-D run with fresh draws and a strategy whose step size adapts
-            (not ``open_es``).
-        restart_sigma: the step size a restart begins with (> 0).
-        restart_after: generations of the strategy (since the run's start
-            or its last restart) before it may restart (>= 1).
-        restart_from: where a restart begins: ``"start"`` the run's initial
-            mean (its seed's best), ``"best"`` the archive's best.
+        restart_below: restarts (beyond the paper; 0, the default, for
+            none), in [0, 1] (docs/evolution.md, "Restarts"). A 3-D run: at
+            the start of each block of fresh draws (``[physics]
+            redraw_every``) a run whose best walks slower than this fraction
+            of ``fitness_params.desired_speed`` on its draw, ``restart_after``
+            generations or more since the strategy began, starts the strategy
+            afresh with step size ``restart_sigma``; the archive stays; needs
+            fresh draws and a strategy whose step size adapts (not ``ssga``
+            or ``open_es``). A planar run (any search): at each multiple of
+            ``restart_after`` generations a run whose best's mean |d_v -
+            speed| is at least ``1 - restart_below`` of d_v (it barely walks
+            in the plane) starts from a new random population, its generation
+            count going on.
+        restart_sigma: the step size a 3-D restart begins with (> 0).
+        restart_after: a 3-D run: generations of the strategy (since the
+            run's start or its last restart) before it may restart; a planar
+            run: generations between its checks (>= 1).
+        restart_from: where a 3-D restart begins: ``"start"`` the run's
+            initial mean (its seed's best), ``"best"`` the archive's best.
     """
 
     population: int = 5000
@@ -317,6 +322,16 @@ def _preset_overrides(name: str) -> dict[str, dict[str, Any]]:
             "run": {"checkpoint_every": 2000, "chunk": 500, "log_every": 20},
             "fitness_params": stable,
         }
+    if name == "quick_restart":
+        # Beyond the paper: `make run`'s planar stage since 2026-12-21, the
+        # quick preset that starts afresh while its best barely walks in the
+        # plane (checked every 500 generations; docs/evolution.md,
+        # "Restarts"): quick's seed 2 stood from generation 0 to 8000 and no
+        # 3-D stage walked from it (docs/results.md, "Gaits that keep
+        # walking"). A run that walks by generation 500 is quick's, bit for bit.
+        quick = _preset_overrides("quick")
+        ev = {**quick["evolution"], "restart_below": 0.1, "restart_after": 500}
+        return {**quick, "evolution": ev}
     if name == "fast":
         # The batched form: k children per generation evaluated as one batch.
         return {
@@ -531,11 +546,6 @@ def validate(cfg: RunConfig) -> RunConfig:
     _validate_oscillator(cfg.oscillator)  # FitnessConfig checks itself when built
     _validate_clearance(cfg.fitness)
     ph = cfg.physics
-    _check(
-        not ev.restart_below or (ph is not None and ph.three_d),
-        "evolution.restart_below is for 3-D runs (physics.kind = '3d'), whose "
-        "best's forward speed it reads",
-    )
     if ph is not None and ph.three_d:
         from cpgevo.body import fitness3d
 
@@ -546,6 +556,11 @@ def validate(cfg: RunConfig) -> RunConfig:
             not ev.restart_below or ph.redraw_every > 0,
             "evolution.restart_below restarts at the blocks of fresh draws: set "
             "physics.redraw_every > 0",
+        )
+        _check(
+            not ev.restart_below or ev.strategy not in ("ssga", "open_es"),
+            f"evolution.restart_below in a 3-D run needs a strategy whose step "
+            f"size adapts (cma_es, sep_cma_es, snes), not {ev.strategy!r}",
         )
         warmup = cfg.fitness.warmup_steps
         _check(
@@ -592,11 +607,6 @@ def _validate_strategy(ev: EvolutionConfig) -> None:
         ev.restart_from in froms,
         f"evolution.restart_from: unknown {ev.restart_from!r}"
         f"{_suggest(ev.restart_from, froms)}; choose one of {', '.join(froms)}",
-    )
-    _check(
-        not ev.restart_below or ev.strategy not in ("ssga", "open_es"),
-        f"evolution.restart_below needs a strategy whose step size adapts "
-        f"(cma_es, sep_cma_es, snes), not {ev.strategy!r}",
     )
     if ev.strategy == "ssga":
         return

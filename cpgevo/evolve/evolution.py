@@ -341,8 +341,31 @@ def _chunk_plan(cfg: config.RunConfig, gen: int, stop: int) -> tuple[int, int, b
     (``fresh``). A resumed run plans the same chunks from its generation."""
     r = _redraw_every(cfg)
     if not r:
-        return stop, 0, False
+        r = _planar_restart_every(cfg)
+        if not r:
+            return stop, 0, False
+        # A planar run's restart checks: at each multiple of restart_after.
+        return min(stop, (gen // r + 1) * r), 0, gen > 0 and gen % r == 0
     return min(stop, (gen // r + 1) * r), gen // r, gen > 0 and gen % r == 0
+
+
+def _planar_restart_every(cfg: config.RunConfig) -> int:
+    """Generations between a planar run's restart checks (``[evolution]
+    restart_after`` when ``restart_below`` is set), 0 for none; a 3-D run's
+    restarts are the strategy's, at its blocks of fresh draws."""
+    ev = cfg.evolution
+    return 0 if cfg.physics.three_d or not ev.restart_below else ev.restart_after
+
+
+def _stands_in_plane(fitness, terms, desired_speed, cfg: config.RunConfig):
+    """Whether a planar run starts afresh at this check (``[evolution]
+    restart_below`` r): its best individual (lowest ``fitness[..., N]``)
+    barely walks, its mean |d_v - speed| (``terms[..., N, T]``) at least
+    ``(1 - r) d_v``. numpy or jnp (jnp's result)."""
+    err = jnp.asarray(terms)[..., cfg.term_names.index("speed_error")]
+    best = jnp.argmin(jnp.asarray(fitness), axis=-1)
+    err = jnp.take_along_axis(err, best[..., None], axis=-1)[..., 0]
+    return err >= (1.0 - cfg.evolution.restart_below) * jnp.asarray(desired_speed)
 
 
 def _stands(terms, desired_speed, counter, cfg: config.RunConfig):
@@ -373,14 +396,19 @@ def _chunk_fn(cfg: config.RunConfig, evaluator: Evaluator, batched: bool):
     are walked on the new draw too and the block's best join it
     (``halloffame.update``), and when ``last`` (the chunk ends the run) the
     hall and the population are walked on one more draw (``_last_draw``)
-    after the chunk's generations. With
+    after the chunk's generations. A planar run with ``[evolution]
+    restart_below`` starts afresh when ``fresh`` (a multiple of
+    ``restart_after``) and its best barely walks (:func:`_stands_in_plane`):
+    a new random population, walked and begun as generation 0's is, at the
+    run's generation. With
     ``[evolution] speculative`` a k = 1 run (``_speculative_width``) makes and
     walks the children of the coming generations as one batch and keeps them
     while they are the sequential run's (``ssga.propose``): the same states
     and metrics, bit for bit where the fitness gives a genome the same bits in
     a batch as alone (docs/evolution.md, "Speculative k = 1").
     """
-    ga_cfg, search_step = _ga_config(cfg), _search(cfg)[1]
+    ga_cfg, (init_search, search_step) = _ga_config(cfg), _search(cfg)
+    three_d = cfg.physics.three_d
     low, high = (jnp.asarray(b) for b in cfg.gene_bounds())
     snaps = jnp.asarray(snapshot_generations(cfg.evolution.generations), jnp.int32)
     log_every, worst = cfg.run.log_every, fitness.WORST_FITNESS
@@ -441,7 +469,20 @@ def _chunk_fn(cfg: config.RunConfig, evaluator: Evaluator, batched: bool):
                                           hof_n=n)  # fmt: skip
 
         evaluate = on(draw)
-        if restart_below:  # a strategy's restart, decided on the last draw
+        if restart_below and not three_d:  # a planar run starts afresh
+
+            def afresh(rs):
+                key_pop, key_ga = jax.random.split(rs.ga.key)
+                n = rs.ga.fitness.shape[0]
+                genes = genome.sample_in(key_pop, n, *cfg.gene_bounds())
+                fit, terms = _grouped(evaluate, genes, n)
+                ga = init_search(key_ga, genes, fit.astype(jnp.float32), terms)
+                return rs.replace(ga=ga.replace(generation=rs.ga.generation))
+
+            stands = _stands_in_plane(rs.ga.fitness, rs.ga.terms,
+                                      fparams.desired_speed, cfg)  # fmt: skip
+            rs = jax.lax.cond(fresh & stands, afresh, lambda rs: rs, rs)
+        elif restart_below:  # a strategy's restart, decided on the last draw
             counter = rs.ga.es["generation_counter"]
             stands = _stands(rs.ga.terms, fparams.desired_speed, counter, cfg)
 
@@ -774,7 +815,8 @@ def _note_standing_source(src: Path, record: dict, src_cfg, log) -> None:
             f"(mean |d_v - speed| {err:.3f} of d_v {d_v:g} m/s); from the one "
             "such gait tried (quick, planar seed 2) 10 of 10 3-D stages stood, "
             'fell or walked backwards (docs/results.md, "Gaits that keep walking"): '
-            "consider another planar --seed"
+            "consider another planar --seed, or --preset quick_restart, which "
+            "starts such a planar run afresh"
         )
 
 
@@ -1199,7 +1241,8 @@ def _loop(
         # to ``stop``, whichever comes first) closes the hall of fame.
         last = min(stop, gen + cfg.run.chunk) >= total
         if fresh and cfg.evolution.restart_below:
-            _note_restarts(tree, fparams, cfg, members, gen, log)
+            note = _note_restarts if cfg.physics.three_d else _note_planar_restarts
+            note(tree, fparams, cfg, members, gen, log)
         rs, metrics = chunk(rs, fparams, jnp.int32(stop), jnp.int32(draw),
                             jnp.bool_(fresh), jnp.bool_(last))  # fmt: skip
         metrics = jax.tree.map(sharding.to_host, metrics)
@@ -1264,6 +1307,25 @@ def _note_restarts(tree, fparams, cfg: config.RunConfig, members, gen: int, log)
             f"({speed[i]:.3f} m/s, < {cfg.evolution.restart_below:g} d_v, or it "
             f"falls from every start); the strategy restarts at {where} with "
             f"sigma {cfg.evolution.restart_sigma:g}"
+        )
+
+
+def _note_planar_restarts(tree, fparams, cfg: config.RunConfig, members, gen, log):
+    """One line per planar run that starts afresh at generation ``gen`` (the
+    chunk decides it from the same state, :func:`_stands_in_plane`)."""
+    d_v = np.asarray(sharding.to_host(fparams.desired_speed))
+    fit, terms = np.asarray(tree["fitness"]), np.asarray(tree["terms"])
+    stands = np.atleast_1d(np.asarray(_stands_in_plane(fit, terms, d_v, cfg)))
+    err = terms[..., cfg.term_names.index("speed_error")]
+    err = np.atleast_1d(np.take_along_axis(err, fit.argmin(-1)[..., None], -1)[..., 0])
+    d_v = np.broadcast_to(d_v, stands.shape)
+    for i in np.flatnonzero(stands):
+        name = f" {members[i].name}" if len(members) > 1 else ""
+        log(
+            f"cpgevo{name}: generation {gen}: the best barely walks in the plane "
+            f"(mean |d_v - speed| {err[i]:.3f} of d_v {d_v[i]:g} m/s, >= "
+            f"{1 - cfg.evolution.restart_below:g} d_v); the population starts "
+            "afresh (evolution.restart_below)"
         )
 
 
