@@ -282,12 +282,13 @@ def test_quick_restart_is_quick_with_planar_restarts():
 
 def test_print_config_of_a_3d_preset_is_toml_in_a_fresh_process():
     """A 3-D preset's config imports MJX, which prints a line on stdout where
-    its optional warp backend is absent: that line goes to stderr, so the
-    printed config is TOML as it stands (``cpgevo evolve ... --print-config >
-    F.toml``)."""
-    out = subprocess.run(
+    its optional warp backend is absent: that line is dropped, so the printed
+    config is TOML as it stands (``cpgevo evolve ... --print-config >
+    F.toml``) and stderr stays empty."""
+    proc = subprocess.run(
         [sys.executable, "-m", "cpgevo.cli", "evolve", "--preset", "cma3d",
          "--print-config"],  # fmt: skip
         capture_output=True, text=True, check=True, timeout=300,
-    ).stdout
-    assert tomllib.loads(out)["preset"] == "cma3d"
+    )
+    assert tomllib.loads(proc.stdout)["preset"] == "cma3d"
+    assert "warp" not in proc.stderr

@@ -466,15 +466,17 @@ def test_closed_loop_walks_that_stop_at_their_fall_score_the_same(
     assert_same_scores(ec, full, cut)
 
 
-def test_host_walks_that_stop_at_their_fall_score_the_same(ec, genes3d):
-    """``c_first_fall(until_fall=True)`` (the check's and walk_check's open
-    loop): the same first falls, distances and flags in float64, two of
-    the four walks shoved over."""
+@pytest.mark.parametrize("closed", [False, True])
+def test_host_walks_that_stop_at_their_fall_score_the_same(ec, genes3d, closed):
+    """``c_first_fall(until_fall=True)`` (the check's and walk_check's
+    walks, open loop and with feedback): the same first falls, distances and
+    flags, two of the four walks shoved over."""
     shove = walk3d.Disturbance(push=6.0, push_angle=-np.pi / 2, push_start=0.3)
     dists = [walk3d.Disturbance(), shove, walk3d.Disturbance(), shove]
     genes = np.repeat(genes3d[None, : genome.N_GENES], 4, axis=0)
-    a = walk3d.c_first_fall(genes, 1.5, ec, 0.02, 4, disturbances=dists)
-    b = walk3d.c_first_fall(genes, 1.5, ec, 0.02, 4, disturbances=dists,
+    fb = feedback.parse("roll:hip_roll:0.3") if closed else None
+    a = walk3d.c_first_fall(genes, 1.5, ec, 0.02, 4, fb=fb, disturbances=dists)
+    b = walk3d.c_first_fall(genes, 1.5, ec, 0.02, 4, fb=fb, disturbances=dists,
                             until_fall=True)  # fmt: skip
     assert a["fell"].tolist() == [False, True, False, True]
     for k in a:

@@ -45,7 +45,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import sys
+import io
 from collections.abc import Callable
 from functools import partial
 
@@ -54,9 +54,10 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-with contextlib.redirect_stdout(sys.stderr):
-    # Without its optional warp backend MJX prints "Failed to import warp"
-    # on stdout, which is cpgevo's output (`--print-config`'s TOML).
+with contextlib.redirect_stdout(io.StringIO()):
+    # Without its optional warp backend (not used here) MJX prints "Failed to
+    # import warp" on stdout, which is cpgevo's output (`--print-config`'s
+    # TOML); stderr is for one-line errors. The line is dropped.
     from mujoco import mjx
 
 from cpgevo.body import feedback

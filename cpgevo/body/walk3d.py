@@ -741,8 +741,10 @@ def c_first_fall(genes, seconds: float, env_config=None, noise: float = 0.0,
     arms at 0, from the starts of :func:`c_walk`, each with its
     :class:`Disturbance` (``disturbances``: N, one, or None), scored up to the
     first fall (what :func:`first_fall` returns; ``obs_out``, a list,
-    receives the walks' obs). ``until_fall``: the open loop's walks stop
-    once fallen (:func:`c_walk`; the same result); the closed loop walks on.
+    receives the walks' obs). ``until_fall``: the walks stop once fallen,
+    open loop (:func:`c_walk`) and closed (:func:`closed_loop`; its float32
+    observations are the ones this scores, so the fall is the same): the
+    same result.
 
     With feedback ``fb`` (a ``feedback.FeedbackConfig``, every gain set) the
     walks run closed-loop
@@ -766,7 +768,8 @@ def c_first_fall(genes, seconds: float, env_config=None, noise: float = 0.0,
     dists = _as_disturbances(disturbances, n)
 
     def walk(W, mu, G, q, v):
-        return closed_loop("c", cfg, W, mu, G, q, v, t, osc, dists)
+        return closed_loop("c", cfg, W, mu, G, q, v, t, osc, dists,
+                           until_fall=until_fall)  # fmt: skip
 
     obs = jax.jit(walk)(W, mu, jnp.asarray(G), jnp.asarray(qpos, jnp.float32),
                         jnp.asarray(qvel, jnp.float32))  # fmt: skip
