@@ -1241,8 +1241,7 @@ def _loop(
         # to ``stop``, whichever comes first) closes the hall of fame.
         last = min(stop, gen + cfg.run.chunk) >= total
         if fresh and cfg.evolution.restart_below:
-            note = _note_restarts if cfg.physics.three_d else _note_planar_restarts
-            note(tree, fparams, cfg, members, gen, log)
+            _note_restarts(tree, fparams, cfg, members, gen, log)
         rs, metrics = chunk(rs, fparams, jnp.int32(stop), jnp.int32(draw),
                             jnp.bool_(fresh), jnp.bool_(last))  # fmt: skip
         metrics = jax.tree.map(sharding.to_host, metrics)
@@ -1292,41 +1291,41 @@ def _loop(
 
 
 def _note_restarts(tree, fparams, cfg: config.RunConfig, members, gen: int, log):
-    """One line per run whose strategy restarts at generation ``gen`` (the
-    chunk decides it from the same state, :func:`_stands`)."""
+    """One line per run that restarts at generation ``gen`` (the chunk decides
+    it from the same state: :func:`_stands` for a 3-D run's strategy,
+    :func:`_stands_in_plane` for a planar run's population)."""
     d_v = np.asarray(sharding.to_host(fparams.desired_speed))
-    terms = np.asarray(tree["terms"])
-    counter = np.asarray(tree["es.generation_counter"])
-    stands = np.atleast_1d(_stands(terms, d_v, counter, cfg))
-    speed = np.atleast_1d(terms[..., 0, cfg.term_names.index("forward_speed")])
-    where = {"start": "the run's start", "best": "the best"}[cfg.evolution.restart_from]
+    terms, ev = np.asarray(tree["terms"]), cfg.evolution
+    if cfg.physics.three_d:
+        counter = np.asarray(tree["es.generation_counter"])
+        stands = np.atleast_1d(_stands(terms, d_v, counter, cfg))
+        speed = np.atleast_1d(terms[..., 0, cfg.term_names.index("forward_speed")])
+        where = {"start": "the run's start", "best": "the best"}[ev.restart_from]
+
+        def why(i):
+            return (
+                f"the best does not walk ({speed[i]:.3f} m/s, < "
+                f"{ev.restart_below:g} d_v, or it falls from every start); the "
+                f"strategy restarts at {where} with sigma {ev.restart_sigma:g}"
+            )
+    else:
+        fit = np.asarray(tree["fitness"])
+        stands = np.atleast_1d(np.asarray(_stands_in_plane(fit, terms, d_v, cfg)))
+        err = terms[..., cfg.term_names.index("speed_error")]
+        err = np.take_along_axis(err, fit.argmin(-1)[..., None], -1)[..., 0]
+        err = np.atleast_1d(err)
+        d_v = np.broadcast_to(d_v, stands.shape)
+
+        def why(i):
+            return (
+                f"the best barely walks in the plane (mean |d_v - speed| "
+                f"{err[i]:.3f} of d_v {d_v[i]:g} m/s, >= {1 - ev.restart_below:g} "
+                "d_v); the population starts afresh (evolution.restart_below)"
+            )
+
     for i in np.flatnonzero(stands):
         name = f" {members[i].name}" if len(members) > 1 else ""
-        log(
-            f"cpgevo{name}: generation {gen}: the best does not walk "
-            f"({speed[i]:.3f} m/s, < {cfg.evolution.restart_below:g} d_v, or it "
-            f"falls from every start); the strategy restarts at {where} with "
-            f"sigma {cfg.evolution.restart_sigma:g}"
-        )
-
-
-def _note_planar_restarts(tree, fparams, cfg: config.RunConfig, members, gen, log):
-    """One line per planar run that starts afresh at generation ``gen`` (the
-    chunk decides it from the same state, :func:`_stands_in_plane`)."""
-    d_v = np.asarray(sharding.to_host(fparams.desired_speed))
-    fit, terms = np.asarray(tree["fitness"]), np.asarray(tree["terms"])
-    stands = np.atleast_1d(np.asarray(_stands_in_plane(fit, terms, d_v, cfg)))
-    err = terms[..., cfg.term_names.index("speed_error")]
-    err = np.atleast_1d(np.take_along_axis(err, fit.argmin(-1)[..., None], -1)[..., 0])
-    d_v = np.broadcast_to(d_v, stands.shape)
-    for i in np.flatnonzero(stands):
-        name = f" {members[i].name}" if len(members) > 1 else ""
-        log(
-            f"cpgevo{name}: generation {gen}: the best barely walks in the plane "
-            f"(mean |d_v - speed| {err[i]:.3f} of d_v {d_v[i]:g} m/s, >= "
-            f"{1 - cfg.evolution.restart_below:g} d_v); the population starts "
-            "afresh (evolution.restart_below)"
-        )
+        log(f"cpgevo{name}: generation {gen}: {why(i)}")
 
 
 def _progress_bar(total: int, start: int) -> tqdm:
