@@ -81,6 +81,49 @@ def test_cycle_by_cycle_c_steps_are_one_rollout(ec, genes3d):
                                atol=1e-6)  # fmt: skip
 
 
+def test_a_cycle_from_inside_jit_is_the_host_step(ec, genes3d):
+    """The closed loop's cycle from inside jit (its inputs cross to the host
+    as one uint32 array, its outputs come back as one) gives the host's
+    steps bit for bit: the integration state, the observations and the
+    senses; a walk held down is not stepped and gives back what it held."""
+    env, cp = walk3d.env(ec), walk3d.c_physics(ec)
+    qpos, qvel = _starts(ec, 3)
+    targets = np.asarray(
+        Controller(reading=ec.reading, feet=env.feet).rollout_genes(
+            jnp.asarray(np.repeat(genes3d[None], 3, axis=0)), 30
+        )
+    )
+    state, senses = cp.start(qpos, qvel)
+    held_obs = np.full((3, walk3d.N_OBS), -0.0, np.float32)
+    held_obs[2, 0] = np.float32(1e-40)  # a subnormal keeps its bits too
+    held_senses = np.full((3, walk3d.N_SENSE), 7.5, np.float32)
+    down = np.array([False, False, True])
+
+    def run(bits, qs):
+        def body(bits, q):
+            bits, obs, sen = walk3d._c_step(
+                cp, bits, q, held=(jnp.asarray(down), held_obs, held_senses)
+            )
+            return bits, (obs, sen)
+
+        return jax.lax.scan(body, bits, jnp.swapaxes(qs, 0, 1))
+
+    bits, (obs, sen) = jax.jit(run)(
+        jnp.asarray(walk3d._as_bits(state)), jnp.asarray(targets)
+    )
+    ref_obs, ref_sen = [], []
+    for t in range(30):
+        state, o, s = cp.step(state, targets[:, t], skip=down)
+        o[2], s[2] = held_obs[2], held_senses[2]
+        ref_obs.append(o)
+        ref_sen.append(s)
+    np.testing.assert_array_equal(walk3d._from_bits(np.asarray(bits)), state)
+    ref_obs, ref_sen = np.stack(ref_obs), np.stack(ref_sen)
+    assert np.asarray(obs).view(np.uint32).tolist() == ref_obs.view(np.uint32).tolist()
+    np.testing.assert_array_equal(np.asarray(sen), ref_sen)
+    assert not np.array_equal(ref_obs[0, :2], ref_obs[-1, :2])  # they walked
+
+
 def test_closed_loop_without_gains_is_the_open_loop(ec, genes3d):
     """G = 0: the same walk as the open loop's, to float32 rounding of the
     targets (the oscillator is vmapped per cycle there, lax.mapped here) and

@@ -43,7 +43,8 @@ MuJoCo C's state crosses JAX between cycles as the raw bits of its float64
 integration state (``mjSTATE_INTEGRATION``: time, qpos, qvel, act, the
 solver's warm start, controls, ...) viewed as ``uint32``: nothing is rounded,
 so stepping cycle by cycle gives ``mujoco.rollout``'s walk bit for bit
-(tested). A cycle is one host call, in which one ``mujoco.batch.Batch`` call
+(tested). A cycle is one host call, its inputs one ``uint32`` array and its
+outputs one (:func:`_c_step`), in which one ``mujoco.batch.Batch`` call
 steps the whole batch on C threads (each row loaded into an MjData and saved
 back: the bits in JAX stay the walks); the host call per cycle still costs
 speed (docs/benchmarks.md).
@@ -837,6 +838,7 @@ def _c_start(cphys: CPhysics, qpos0, qvel0):
     b = qpos0.shape[:-1]
 
     def host(qpos, qvel):
+        qpos, qvel = np.asarray(qpos), np.asarray(qvel)  # NumPy: no JAX ops per walk
         lead = qpos.shape[:-1]
         state, senses = cphys.start(
             np.reshape(qpos, (-1, qpos.shape[-1])),
@@ -859,42 +861,61 @@ def _c_step(cphys: CPhysics, bits, q_leg, disturbances=None, draw=None, held=Non
     (``disturbances`` a tuple, or with a traced ``draw`` a host function
     ``draw -> tuple``, as in :func:`observe_c`). ``held``: ``(down[B],
     obs[B, 15], senses[B, 9])``: the walks ``down`` are not stepped and give
-    back that observation and those senses (:func:`_c_until_fall`)."""
-    b = bits.shape[:-1]
+    back that observation and those senses (:func:`_c_until_fall`).
 
-    def host(bits, q, *rest):
-        lead = bits.shape[:-1]
-        rest = [np.asarray(x) for x in rest]  # NumPy: no JAX ops per cycle
-        draw = rest.pop() if len(rest) in (1, 4) else None
-        dists = disturbances if draw is None else disturbances(draw_of(draw))
+    The cycle's inputs cross to the host as one ``uint32`` array and its
+    outputs come back as one (:func:`_pack`; each argument of a
+    ``jax.pure_callback`` costs about 40 us a call on this CPU, a cycle at
+    16 robots about 500 us of physics): the raw bits, so nothing is
+    rounded."""
+    n = bits.shape[-1]
+    parts = [bits, q_leg]
+    if held is not None:
+        down, last_obs, last_senses = held
+        parts += [down[..., None], last_obs, last_senses]
+    widths = [x.shape[-1] for x in parts[1:]]
+
+    def host(packed, *draw):
+        packed = np.asarray(packed)  # NumPy: no JAX ops per cycle
+        lead = packed.shape[:-1]
+        flat = packed.reshape(-1, packed.shape[-1])
+        cols = np.cumsum([n] + widths)
+        q, *rest = (np.ascontiguousarray(flat[:, a:z])
+                    for a, z in zip(cols[:-1], cols[1:], strict=True))  # fmt: skip
+        q = q.view(np.float32)
+        dists = disturbances if not draw else disturbances(draw_of(draw[0]))
         skip = None
         if rest:
-            skip, last_obs, last_senses = (
-                np.reshape(x, (-1, x.shape[-1]) if x.ndim > len(lead) else (-1,))
-                for x in rest
-            )
-        state, obs, senses = cphys.step(
-            _from_bits(np.reshape(bits, (-1, bits.shape[-1]))),
-            np.reshape(q, (-1, q.shape[-1])),
-            dists,
-            skip,
-        )
+            skip = rest[0][:, 0] != 0
+            last_obs, last_senses = rest[1].view(np.float32), rest[2].view(np.float32)
+        state, obs, senses = cphys.step(_from_bits(flat[:, :n]), q, dists, skip)
         if skip is not None and skip.any():
             obs[skip], senses[skip] = last_obs[skip], last_senses[skip]
-        return (
-            _as_bits(state).reshape(lead + (-1,)),
-            obs.reshape(lead + (N_OBS,)),
-            senses.reshape(lead + (N_SENSE,)),
+        out = np.concatenate(
+            [_as_bits(state), obs.view(np.uint32), senses.view(np.uint32)], axis=-1
         )
+        return out.reshape(lead + (-1,))
 
-    shapes = (
-        jax.ShapeDtypeStruct(bits.shape, jnp.uint32),
-        jax.ShapeDtypeStruct(b + (N_OBS,), jnp.float32),
-        jax.ShapeDtypeStruct(b + (N_SENSE,), jnp.float32),
-    )
-    args = (bits, q_leg) + (() if held is None else tuple(held))
-    args = args + (() if draw is None else (draw,))
-    return jax.pure_callback(host, shapes, *args, vmap_method="broadcast_all")
+    out = jax.ShapeDtypeStruct(bits.shape[:-1] + (n + N_OBS + N_SENSE,), jnp.uint32)
+    args = (_pack(parts),) + (() if draw is None else (draw,))
+    out = jax.pure_callback(host, out, *args, vmap_method="broadcast_all")
+    obs = jax.lax.bitcast_convert_type(out[..., n : n + N_OBS], jnp.float32)
+    senses = jax.lax.bitcast_convert_type(out[..., n + N_OBS :], jnp.float32)
+    return out[..., :n], obs, senses
+
+
+def _pack(parts):
+    """``parts`` (``uint32``, ``float32`` or ``bool`` arrays of the same
+    leading shape) side by side as one ``uint32`` array: floats as their raw
+    bits, booleans as 0 / 1."""
+    def u32(x):
+        if x.dtype == jnp.float32:
+            return jax.lax.bitcast_convert_type(x, jnp.uint32)
+        if x.dtype not in (jnp.uint32, jnp.bool_):
+            raise TypeError(f"cannot pack {x.dtype} exactly as uint32")
+        return x.astype(jnp.uint32)
+
+    return jnp.concatenate([u32(x) for x in parts], axis=-1)
 
 
 def _c_loop_physics(cphys: CPhysics, env_cfg, qpos0, qvel0, until_fall: bool,
