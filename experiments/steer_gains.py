@@ -154,7 +154,7 @@ def _run(a) -> int:
         raise ConfigError(f"--out {out} exists and is not empty")
     if a.starts < 1:
         raise ConfigError("--starts must be >= 1")
-    low, high = command.GENE_MIN, command.GENE_MAX
+    low, high = command.GAIN_MIN, command.GENE_MAX  # a hip yaw gain may be < 0
     grid = (("--stride", a.stride), ("--rate", a.rate), ("--asym", a.asym),
             ("--yaw", a.yaw))  # fmt: skip
     for i, (name, vals) in enumerate(grid):
@@ -193,6 +193,8 @@ def _run(a) -> int:
     had_gains = bool(physics.get("commands"))
     physics["commands"] = True
     physics["command_v_ref"] = gait.physics.command_v_ref
+    if best["K"][3] < physics.get("command_yaw_min", 0.0):  # a search from it keeps it
+        physics["command_yaw_min"] = command.GAIN_MIN[3]
     runfolder.write_json(out / runfolder.CONFIG_FILE, record)
     data = json.loads(runfolder.best_file(a.run).read_text())
     if had_gains:

@@ -18,6 +18,7 @@ from cpgevo.body.physics import term_names as physics_terms
 from cpgevo.cpg import command, gait, genome, oscillator
 from cpgevo.cpg.controller import Controller
 from cpgevo.errors import ConfigError, InputFileError
+from cpgevo.evolve import config
 from cpgevo.measure import terms as fterms
 
 FIXTURES = Path(__file__).parent / "fixtures"
@@ -154,6 +155,42 @@ def test_a_command_changes_the_cycle_as_documented(walking_genes):
 def test_command_gains_are_clipped_to_their_bounds():
     k = command.gains(jnp.asarray([99.0, -5.0, -9.0, 3.0]))
     assert np.asarray(k).tolist() == [10.0, 0.0, -2.0, 3.0]
+    # The hip yaw gain decodes down to -6: its sign may be a gait's.
+    k = command.gains(jnp.asarray([[1.0, 1.0, 0.0, -2.0], [1.0, 1.0, 0.0, -9.0]]))
+    assert np.asarray(k)[:, 3].tolist() == [-2.0, -6.0]
+
+
+def test_a_negative_yaw_gain_yaws_the_legs_the_other_way(walking_genes):
+    """K3 < 0: the same cycle with each hip yaw target negated (a gait that
+    the positive gain turns right turns left), every other target the same."""
+    W, mu = genome.decode(jnp.asarray(walking_genes))
+    legs = Controller()
+    s0 = oscillator.default_state()
+    for _ in range(40):  # into the rhythm, a hip pitch away from 0
+        s0, _, _ = legs.step(W, mu, s0)
+    cmd = jnp.asarray([0.1, 0.2], jnp.float32)
+    q = [np.asarray(command.step(legs, W, mu, jnp.asarray([0.0, 1.0, 0.5, k]), s0,
+                                 cmd)[1]) for k in (2.0, -2.0)]  # fmt: skip
+    yaws = [gait.HIP_YAW, 6 + gait.HIP_YAW]
+    assert np.all(np.abs(q[0][yaws]) > 1e-3)
+    np.testing.assert_array_equal(q[1][yaws], -q[0][yaws])
+    np.testing.assert_array_equal(np.delete(q[1], yaws), np.delete(q[0], yaws))
+
+
+def test_a_search_keeps_the_yaw_gain_positive_unless_told():
+    """physics.command_yaw_min is the search's low bound of the hip yaw gain
+    (0 by default; down to -6), checked in one line."""
+    cfg = config.preset("quick3d")
+    ph = dataclasses.replace(cfg.physics, commands=True)
+    assert dataclasses.replace(cfg, physics=ph).gene_bounds()[0][-1] == 0.0
+    ph = dataclasses.replace(ph, command_yaw_min=-6.0)
+    low, high = dataclasses.replace(cfg, physics=ph).gene_bounds()
+    assert (low[-1], high[-1]) == (-6.0, 6.0)
+    for bad in (0.5, -6.5, float("nan"), True, "-1"):
+        match = r"command_yaw_min must be in \[-6, 0\]"
+        with pytest.raises(ConfigError, match=match) as e:
+            PhysicsConfig(kind="3d", command_yaw_min=bad)
+        assert "\n" not in str(e.value)
 
 
 @pytest.mark.parametrize(

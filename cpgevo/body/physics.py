@@ -21,6 +21,7 @@ import dataclasses
 
 import numpy as np
 
+from cpgevo.cpg import command
 from cpgevo.cpg.oscillator import CONTROL_PERIOD_S
 from cpgevo.errors import ConfigError
 from cpgevo.measure import terms as fterms
@@ -120,6 +121,11 @@ class PhysicsConfig:
             by default): at it every command factor is 1, so the gait walks
             as it was seeded; a gait evolved at another d_v steers about its
             own (inside ``speed_range``).
+        command_yaw_min: the search's lower bound of the hip yaw gain (per
+            rad/s; 0 by default: a positive turn command yaws the leg flexed
+            forward to the left). Down to ``-6``: the gain's sign is evolved,
+            for a gait that the positive gain turns the wrong way
+            (``cpgevo.cpg.command``).
         command_weight: weight of the tracking error (each of speed and yaw
             rate normalised by ``steer.SPEED_TOL``, ``steer.TURN_TOL`` and
             capped at ``steer.ERROR_CAP``; a segment the robot falls in
@@ -154,6 +160,7 @@ class PhysicsConfig:
     command_settle: float = 1.0
     command_weight: float = 1.0
     command_v_ref: float = 0.1
+    command_yaw_min: float = 0.0
 
     def __post_init__(self):
         for name, aliases in (("kind", KIND_ALIASES), ("impl", IMPL_ALIASES)):
@@ -278,6 +285,13 @@ class PhysicsConfig:
                 and 0 < v_ref <= 1):  # fmt: skip
             raise ConfigError(
                 f"physics.command_v_ref must be a speed in (0, 1] m/s, got {v_ref!r}"
+            )
+        y_min, floor = self.command_yaw_min, command.GAIN_MIN[3]
+        if not (isinstance(y_min, (int, float)) and not isinstance(y_min, bool)
+                and np.isfinite(y_min) and floor <= y_min <= 0):  # fmt: skip
+            raise ConfigError(
+                f"physics.command_yaw_min must be in [{floor:g}, 0] (per rad/s), "
+                f"got {y_min!r}"
             )
         lo, hi = self.speed_range
         if self.commands and not lo - 1e-9 <= v_ref <= hi + 1e-9:

@@ -23,11 +23,15 @@ stride's amplitude is the Eq. (4) gains' (``mu``), so ``K[0]`` lengthens it;
 a longer stride of the right leg than the left turns the walk left, and a
 hip yaw that follows a leg's swing (the leg flexed forward turns its toes
 left for ``w > 0``) turns the foot it lands on toward the turn. The speed
-gains and the hip yaw's are ``>= 0``, their signs fixed here, so a command's
-direction means the same for every genome; the stride asymmetry's sign is
-evolved (:data:`GENE_MIN`). With the neutral command ``(v_ref, 0)`` every factor is
-exactly 1 and the yaws exactly 0, and :func:`step` gives
-``Controller.step``'s targets bit for bit (tested).
+gains are ``>= 0``, their signs fixed here; the stride asymmetry's sign is
+evolved (:data:`GENE_MIN`), and the hip yaw's is ``>= 0`` in a search unless
+``physics.command_yaw_min`` lets it go negative: which way the yaw turns a
+gait depends on when in its cycle the leg is flexed forward (measured: a
+gait that a positive gain turns right, docs/results.md, "Steering a fast
+gait"). A genome decodes to any gain in ``[GAIN_MIN, GENE_MAX]``. With
+the neutral command ``(v_ref, 0)`` every factor is exactly 1 and the yaws
+exactly 0, and :func:`step` gives ``Controller.step``'s targets bit for bit
+(tested).
 
 Needs only jax and numpy, like the rest of ``cpgevo.cpg``.
 """
@@ -52,6 +56,10 @@ N_GENES = len(GENE_NAMES)
 # 41 degrees left at K[3] w = 0.45 (docs/decisions.md, "Steering").
 GENE_MIN = (0.0, 0.0, -2.0, 0.0)
 GENE_MAX = (10.0, 5.0, 2.0, 6.0)
+# What a genome's gains decode to (:func:`gains`): the search's bounds, but a
+# hip yaw gain down to -GENE_MAX's (a search's own lower bound is
+# ``physics.command_yaw_min``, 0 by default, so a run searches inside it).
+GAIN_MIN = GENE_MIN[:3] + (-GENE_MAX[3],)
 # Where a steering run's genomes seeded from a run without command gains
 # (--init-from) start: measured on make run's seed-0 gait (MuJoCo C, 10 s
 # from standing, docs/results.md, "Steering"): the pace alone (K[1] = 3)
@@ -90,10 +98,10 @@ def _show(x: np.ndarray) -> str:
 
 def gains(genes) -> jnp.ndarray:
     """The command gains ``K[..., 4]`` of the last :data:`N_GENES` genes of a
-    genome, clipped to ``[GENE_MIN, GENE_MAX]``."""
+    genome, clipped to ``[GAIN_MIN, GENE_MAX]``."""
     k = jnp.asarray(genes)[..., -N_GENES:]
     low, high = (jnp.broadcast_to(jnp.asarray(b, k.dtype), k.shape)
-                 for b in (GENE_MIN, GENE_MAX))  # fmt: skip
+                 for b in (GAIN_MIN, GENE_MAX))  # fmt: skip
     return jnp.clip(k, low, high)
 
 

@@ -212,7 +212,7 @@ class RunConfig:
         """``(low[G], high[G])`` float32: ``bounds`` for the 53, then
         ``[0, physics.feedback_gain_max]`` for each evolved feedback gain,
         then ``[command.GENE_MIN, command.GENE_MAX]`` for a steering run's command
-        gains."""
+        gains (the hip yaw gain's low bound ``physics.command_yaw_min``)."""
         import numpy as np
 
         from cpgevo.cpg import command
@@ -223,6 +223,8 @@ class RunConfig:
         gmax = 0.0 if n_fb == 0 else p.feedback_gain_max
         cmax = np.asarray(command.GENE_MAX, np.float32)[:n_cmd]
         cmin = np.asarray(command.GENE_MIN, np.float32)[:n_cmd]
+        if n_cmd == command.N_GENES:
+            cmin[-1] = p.command_yaw_min
         low = np.concatenate([self.bounds.low(), np.zeros(n_fb, np.float32), cmin])
         fb_high = np.full(n_fb, gmax, np.float32)
         high = np.concatenate([self.bounds.high(), fb_high, cmax])
