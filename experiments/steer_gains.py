@@ -193,7 +193,7 @@ def _run(a) -> int:
     had_gains = bool(physics.get("commands"))
     physics["commands"] = True
     physics["command_v_ref"] = gait.physics.command_v_ref
-    if best["K"][3] < physics.get("command_yaw_min", 0.0):  # a search from it keeps it
+    if best["K"][3] < gait.physics.command_yaw_min:  # a search from it keeps it
         physics["command_yaw_min"] = command.GAIN_MIN[3]
     runfolder.write_json(out / runfolder.CONFIG_FILE, record)
     data = json.loads(runfolder.best_file(a.run).read_text())

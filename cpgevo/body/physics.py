@@ -280,15 +280,12 @@ class PhysicsConfig:
                 f"physics.command_weight must be finite and >= 0, got {w}"
             )
         v_ref = self.command_v_ref
-        if not (isinstance(v_ref, (int, float)) and not isinstance(v_ref, bool)
-                and np.isfinite(v_ref)
-                and 0 < v_ref <= 1):  # fmt: skip
+        if not (_finite_number(v_ref) and 0 < v_ref <= 1):
             raise ConfigError(
                 f"physics.command_v_ref must be a speed in (0, 1] m/s, got {v_ref!r}"
             )
         y_min, floor = self.command_yaw_min, command.GAIN_MIN[3]
-        if not (isinstance(y_min, (int, float)) and not isinstance(y_min, bool)
-                and np.isfinite(y_min) and floor <= y_min <= 0):  # fmt: skip
+        if not (_finite_number(y_min) and floor <= y_min <= 0):
             raise ConfigError(
                 f"physics.command_yaw_min must be in [{floor:g}, 0] (per rad/s), "
                 f"got {y_min!r}"
@@ -342,6 +339,11 @@ class PhysicsConfig:
         from cpgevo.cpg import command
 
         return command.N_GENES if self.commands else 0
+
+
+def _finite_number(x) -> bool:
+    """``x`` is a finite int or float (not a bool, not a string)."""
+    return isinstance(x, (int, float)) and not isinstance(x, bool) and np.isfinite(x)
 
 
 def term_names(physics: PhysicsConfig | None) -> tuple[str, ...]:

@@ -873,15 +873,14 @@ def _c_step(cphys: CPhysics, bits, q_leg, disturbances=None, draw=None, held=Non
     if held is not None:
         down, last_obs, last_senses = held
         parts += [down[..., None], last_obs, last_senses]
-    widths = [x.shape[-1] for x in parts[1:]]
+    cols = np.cumsum([0] + [x.shape[-1] for x in parts])  # each part's columns
+    spans = list(zip(cols[1:-1], cols[2:], strict=True))  # those after the bits
 
     def host(packed, *draw):
         packed = np.asarray(packed)  # NumPy: no JAX ops per cycle
         lead = packed.shape[:-1]
         flat = packed.reshape(-1, packed.shape[-1])
-        cols = np.cumsum([n] + widths)
-        q, *rest = (np.ascontiguousarray(flat[:, a:z])
-                    for a, z in zip(cols[:-1], cols[1:], strict=True))  # fmt: skip
+        q, *rest = (np.ascontiguousarray(flat[:, a:z]) for a, z in spans)
         q = q.view(np.float32)
         dists = disturbances if not draw else disturbances(draw_of(draw[0]))
         skip = None
