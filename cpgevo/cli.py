@@ -262,7 +262,8 @@ def _add_evolve(sub):
         "--init-from",
         metavar="RUN_DIR",
         help="seed the population with the best genomes of RUN_DIR's newest "
-        "checkpoint, e.g. a planar run seeding a 3-D one (default: random)",
+        "checkpoint, e.g. a planar run seeding a 3-D one, or one member of a "
+        "sweep (SWEEP/runs/NAME) (default: random)",
     )
     p.add_argument(
         "--print-config",

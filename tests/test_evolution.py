@@ -6,6 +6,7 @@ runs the real fitness end to end.
 
 import json
 import os
+import shutil
 import signal
 
 import jax
@@ -457,6 +458,38 @@ def test_run_folder_reader(tmp_path):
     sweep_pop = runfolder.read_population(s)
     assert sweep_pop.names == ["table3", "speed"] and sweep_pop.genes.shape[0] == 2
     assert [m for m, _ in runfolder.best_files(s)] == ["speed", "table3"]
+    # A member's folder reads as its slice of the stacked checkpoint.
+    member = runfolder.read_population(s / "runs" / "speed")
+    assert member.names is None and member.generation == sweep_pop.generation
+    np.testing.assert_array_equal(member.genes, sweep_pop.genes[1])
+    np.testing.assert_array_equal(member.fitness, sweep_pop.fitness[1])
+    moved = tmp_path / "alone"  # a member without its sweep has no population
+    shutil.copytree(s / "runs" / "speed", moved)
+    assert runfolder.sweep_member(moved) is None
+    assert runfolder.read_population(moved) is None
+
+
+def test_init_from_a_sweep_member_seeds_its_population(tmp_path):
+    s = tmp_path / "s"
+    kw = dict(progress=False, evaluator=toy, log=lambda s: None)
+    evolution.run_sweep(sweep_cfg(), s, **kw)
+    member = runfolder.read_population(s / "runs" / "speed")
+    dst = tmp_path / "dst"
+    cfg = tiny(evolution={"generations": 5})
+    evolution.evolve(cfg, dst, init_from=s / "runs" / "speed", until=0, **kw)
+    record = json.loads((dst / "config.json").read_text())
+    assert record["init_from"]["path"] == str((s / "runs" / "speed").resolve())
+    order = np.argsort(member.fitness, kind="stable")
+    n = cfg.evolution.population
+    seeded = final_state(dst)["genes"][:n]
+    np.testing.assert_array_equal(seeded, member.genes[order][:n])
+    with pytest.raises(ConfigError, match=r"is a 'sweep' folder; .*/runs/NAME\)$"):
+        evolution.evolve(cfg, tmp_path / "x", init_from=s, **kw)
+    moved = tmp_path / "alone"
+    shutil.copytree(s / "runs" / "speed", moved)
+    with pytest.raises(ConfigError, match=r"sweep's checkpoint, .*: not found\)$"):
+        evolution.evolve(cfg, tmp_path / "y", init_from=moved, **kw)
+    assert not (tmp_path / "x").exists() and not (tmp_path / "y").exists()
 
 
 def test_init_from_a_damaged_newest_checkpoint_says_so(tmp_path):

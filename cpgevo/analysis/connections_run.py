@@ -98,42 +98,23 @@ def _read_config(run_dir: Path) -> tuple[dict, Any]:
     return runfolder.read_config(run_dir)
 
 
-def _population(run_dir: Path, member: int | None):
+def _population(run_dir: Path):
     """``(genes[N, 53], fitness[N])`` of the newest good checkpoint of a run
-    (or of member ``member`` of a sweep folder), or None."""
+    (a sweep member's slice of its sweep's, ``runfolder.read_population``), or
+    None."""
     from cpgevo.evolve import runfolder
 
     pop = runfolder.read_population(run_dir)
     if pop is None:
         return None
     genes, fit = pop.genes, pop.fitness
-    ckpt_dir = run_dir / runfolder.CHECKPOINTS
-    if member is not None:
-        if genes.ndim != 3 or member >= genes.shape[0]:
-            raise CheckpointError(f"{ckpt_dir} does not hold sweep member {member}")
-        genes, fit = genes[member], fit[member]
     if genes.ndim != 2 or genes.shape[-1] != genome.N_GENES:
+        ckpt_dir = run_dir / runfolder.CHECKPOINTS
         raise CheckpointError(f"{ckpt_dir}: unexpected genes shape {genes.shape}")
     return genes, fit
 
 
-def _sweep_checkpoint(member_dir: Path, record: dict):
-    """``(sweep folder, member index)`` of a sweep member: the population
-    lives in its sweep's stacked checkpoint; ``(None, None)`` if not found."""
-    from cpgevo.evolve import runfolder
-
-    for sweep_dir in (Path(str(record.get("sweep", ""))), member_dir.parent.parent):
-        path = sweep_dir / runfolder.CONFIG_FILE
-        if not path.is_file():
-            continue
-        runs = runfolder.read_json(path).get("runs", [])
-        names = [r.get("name") for r in runs if isinstance(r, dict)]
-        if member_dir.name in names:
-            return sweep_dir, names.index(member_dir.name)
-    return None, None
-
-
-def _run_source(run_dir: Path, record: dict, cfg, top_k: int | None) -> Source:
+def _run_source(run_dir: Path, cfg, top_k: int | None) -> Source:
     from cpgevo.evolve import evolution, runfolder
 
     best = runfolder.best_file(run_dir)
@@ -141,10 +122,7 @@ def _run_source(run_dir: Path, record: dict, cfg, top_k: int | None) -> Source:
     if top_k is None and best is not None:
         genes, labels = genome.load_genes(best)[None], [name]
     else:
-        folder, member = run_dir, None
-        if record.get("kind") == "sweep-member":
-            folder, member = _sweep_checkpoint(run_dir, record)
-        pop = None if folder is None else _population(folder, member)
+        pop = _population(run_dir)
         if pop is None and top_k is not None:
             raise MissingPathError(
                 f"{run_dir} has no checkpoint (--top-k reads its final population)"
@@ -190,10 +168,10 @@ def load_sources(run_dir, top_k: int | None = None) -> list[Source]:
         sources = []
         for r in runs:
             member = run_dir / "runs" / str(r.get("name"))
-            m_record, m_cfg = _read_config(member)
-            sources.append(_run_source(member, m_record, m_cfg, top_k))
+            _, m_cfg = _read_config(member)
+            sources.append(_run_source(member, m_cfg, top_k))
         return sources
-    return [_run_source(run_dir, record, cfg, top_k)]
+    return [_run_source(run_dir, cfg, top_k)]
 
 
 def collect_sources(

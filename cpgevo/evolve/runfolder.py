@@ -459,16 +459,33 @@ class Population:
 
 def read_population(run_dir: Path) -> Population | None:
     """The newest good checkpoint's population of a run or sweep folder, None
-    where it has no checkpoint. A checkpoint folder whose every step is bad
-    raises ``CheckpointError`` (one line)."""
+    where it has no checkpoint. A sweep member's folder gives its slice of its
+    sweep's stacked checkpoint (``sweep_member``). A checkpoint folder whose
+    every step is bad raises ``CheckpointError`` (one line)."""
     run_dir = Path(run_dir)
+    found = sweep_member(run_dir)
+    if found is not None:
+        return _read_population(*found)
+    return _read_population(run_dir, None)
+
+
+# The checkpoint arrays that a sweep stacks per member (the hall's with it).
+_MEMBER_KEYS = ("genes", "fitness", "hof_genes", "hof_fitness", "hof_n")
+
+
+def _read_population(run_dir: Path, member: int | None) -> Population | None:
     ckpt = run_dir / CHECKPOINTS
     if not checkpoint.list_steps(ckpt):
         return None
     gen, tree, _, skipped = checkpoint.restore(ckpt)
     genes = np.asarray(tree.get("genes"), np.float32)
-    fit = np.asarray(tree.get("fitness"), np.float32)
     names = None
+    if member is not None:  # one member of a stacked checkpoint
+        if genes.ndim != 3 or not 0 <= member < genes.shape[0]:
+            raise CheckpointError(f"{ckpt} does not hold sweep member {member}")
+        tree = {k: np.asarray(v)[member] for k, v in tree.items() if k in _MEMBER_KEYS}
+        genes = np.asarray(tree["genes"], np.float32)
+    fit = np.asarray(tree.get("fitness"), np.float32)
     if genes.ndim == 3:  # a sweep: members in config order
         names = [str(i) for i in range(genes.shape[0])]
         try:
@@ -487,6 +504,30 @@ def read_population(run_dir: Path) -> Population | None:
             hall = np.asarray(tree["hof_genes"], np.float32)[order]
             hall_fit = means
     return Population(int(gen), genes, fit, names, list(skipped), hall, hall_fit)
+
+
+def sweep_member(member_dir: Path) -> tuple[Path, int] | None:
+    """``(sweep folder, member index)`` of a sweep member's folder, whose
+    population lives in its sweep's stacked checkpoint; None for any other
+    folder, or a member whose sweep folder is not found (its parent's parent,
+    as the sweep writes it, or the path its ``config.json`` records)."""
+    try:
+        record = read_json(member_dir / CONFIG_FILE)
+    except (CheckpointError, MissingPathError):
+        return None
+    if not isinstance(record, dict) or record.get("kind") != "sweep-member":
+        return None
+    for sweep_dir in (member_dir.parent.parent, Path(str(record.get("sweep", "")))):
+        try:
+            runs = read_json(sweep_dir / CONFIG_FILE).get("runs")
+        except (CheckpointError, MissingPathError, AttributeError):
+            continue
+        if not isinstance(runs, list):
+            continue
+        names = [r.get("name") if isinstance(r, dict) else None for r in runs]
+        if member_dir.name in names:
+            return sweep_dir, names.index(member_dir.name)
+    return None
 
 
 # --- seeding a run from another -------------------------------------------------
@@ -522,12 +563,12 @@ def seed_population(
     at the neutral command as it was). Without ``physics`` the run is taken
     to have the source's feedback spec and no commands. A source with a hall
     of fame (``physics.hall_of_fame``) gives its members first, best mean
-    first (best.json's genome leads), then its population. The
-    source must be a single run (a sweep's runs share one stacked
-    checkpoint: seed from one run). Newer checkpoints that do not verify
-    are passed over for the newest good one, and ``log`` says so in one line.
-    Raises ``MissingPathError`` / ``ConfigError`` (one line) before anything
-    is written.
+    first (best.json's genome leads), then its population. The source is
+    a single run or one member of a sweep (``<sweep>/runs/<name>``: its
+    slice of the sweep's stacked checkpoint, ``sweep_member``). Newer
+    checkpoints that do not verify are passed over for the newest good one,
+    and ``log`` says so in one line. Raises ``MissingPathError`` /
+    ``ConfigError`` (one line) before anything is written.
     """
     low, high = (np.asarray(b, np.float32) for b in bounds)
     g_run = low.shape[0]
@@ -539,17 +580,23 @@ def seed_population(
         record = read_record(src)
     except CheckpointError as err:
         raise ConfigError(f"--init-from: {err}") from None
-    if record["kind"] != "run":
+    if record["kind"] == "sweep":
         raise ConfigError(
-            f"--init-from: {src} is a {record['kind']!r} folder; seed from a single "
-            "run (`cpgevo evolve`)"
+            f"--init-from: {src} is a 'sweep' folder; seed from a single run "
+            f"(`cpgevo evolve`) or from one member ({src / 'runs'}/NAME)"
         )
     try:
         pop = read_population(src)
     except CheckpointError as err:
         raise ConfigError(f"--init-from: {err}") from None
     if pop is None:
-        raise ConfigError(f"--init-from: {src} has no checkpoint to seed from")
+        where = (
+            " (a sweep member's population is in its sweep's checkpoint, "
+            f"{src.parent.parent / CHECKPOINTS}: not found)"
+            if record["kind"] == "sweep-member"
+            else ""
+        )
+        raise ConfigError(f"--init-from: {src} has no checkpoint to seed from{where}")
     gen, genes, fit = pop.generation, pop.genes, pop.fitness
     g_src = genes.shape[1] if genes.ndim == 2 else -1
     src_ph = record["config"].get("physics")
