@@ -5,6 +5,7 @@ cycles after a 0.1 s warm-up), MuJoCo C physics (no MJX compile) except where
 MJX itself is the subject.
 """
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -331,7 +332,7 @@ def test_a_3d_run_from_before_disturbances_resumes_the_same(tmp_path, run3d):
     shutil.copytree(run3d, old)
     shutil.copytree(run3d, new)
     record = json.loads((old / "config.json").read_text())
-    for key in (*physics.DISTURBANCES, "push_window"):
+    for key in (*physics.DISTURBANCES, "push_window", "push_directions"):
         del record["config"]["physics"][key]
     (old / "config.json").write_text(json.dumps(record))
     a = evolution.resume(old, generations=6, **quiet())
@@ -391,6 +392,7 @@ def test_presets_and_experiment_configs_load():
         ({"latency": 1.5}, "physics.latency: expected an integer"),
         ({"push_impulse": 1.0, "push_window": [0.1, 0.5]}, "physics.push_window"),
         ({"push_window": [0.2, 0.1]}, "physics.push_window"),
+        ({"push_directions": "left"}, "physics.push_directions must be one of any, "),
     ],
 )
 def test_bad_physics_config(section, message):
@@ -447,6 +449,31 @@ def test_disturbances_are_drawn_per_start_and_walked(fixture_genes):
     plain = fitness3d.walk_metrics(fixture_genes[:1], physics.PhysicsConfig(**kw))
     hit = fitness3d.walk_metrics(fixture_genes[:1], ph)
     assert hit["fitness"][0] != plain["fitness"][0]
+
+
+def test_side_pushes_come_from_the_lateral_half_of_the_circle():
+    """``push_directions = "sides"`` changes only the pushes' directions:
+    within 45 degrees of the left or the right, both sides drawn; every
+    other number of the draw is the default's."""
+    kw = dict(kind="3d", impl="c", seconds=1.0, starts=64, push_impulse=2.0,
+              push_window=(0.2, 0.6), mass_range=0.1, latency=1)  # fmt: skip
+    any_ = fitness3d.disturbances(physics.PhysicsConfig(**kw), 3, 2)
+    assert any_ == fitness3d.disturbances(
+        physics.PhysicsConfig(**kw, push_directions="any"), 3, 2
+    )
+    sides = fitness3d.disturbances(
+        physics.PhysicsConfig(**kw, push_directions="sides"), 3, 2
+    )
+    lateral = []
+    for a, b in zip(any_[1:], sides[1:], strict=True):
+        assert dataclasses.replace(b, push_angle=a.push_angle) == a
+        y = np.sin(b.push_angle)  # +1 left, -1 right
+        assert abs(y) >= np.sin(np.pi / 4) - 1e-12
+        # The side follows the draw: u < 0.5 (angle/2pi of "any") is the left.
+        assert (y > 0) == (a.push_angle < np.pi)
+        lateral.append(y > 0)
+    assert 0 < sum(lateral) < len(lateral)
+    assert sum(abs(np.cos(a.push_angle)) > np.cos(np.pi / 4) for a in any_[1:]) > 0
 
 
 def test_init_from_bad_sources(tmp_path, planar_run):

@@ -152,7 +152,7 @@ def disturbances(physics: PhysicsConfig, seed: int, draw: int = 0) -> tuple | No
         a = u[i]
         out.append(walk3d.Disturbance(
             push=physics.push_impulse * a[0],
-            push_angle=2 * np.pi * a[1],
+            push_angle=push_angle(physics.push_directions, a[1]),
             push_start=lo + (hi - lo) * a[2],
             mass_scale=1 + physics.mass_range * (2 * a[3] - 1),
             friction=(1 + physics.friction_range * (2 * a[4] - 1)
@@ -166,6 +166,16 @@ def disturbances(physics: PhysicsConfig, seed: int, draw: int = 0) -> tuple | No
             ),
         ))  # fmt: skip
     return tuple(out)
+
+
+def push_angle(directions: str, u: float) -> float:
+    """A push's direction (rad, 0 forward, pi / 2 to the left) from a uniform
+    draw ``u`` in [0, 1): uniform over the circle (``"any"``), or within
+    pi / 4 of the left (``u < 0.5``) or the right side (``"sides"``)."""
+    if directions == "any":
+        return 2 * np.pi * u
+    side = np.pi / 2 if u < 0.5 else -np.pi / 2
+    return side + np.pi / 2 * ((2 * u) % 1.0 - 0.5)
 
 
 # -- scoring --------------------------------------------------------------------------

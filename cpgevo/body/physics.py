@@ -39,6 +39,8 @@ N_TERMS = len(TERM_NAMES)
 # A steering run's two more terms (``commands = true``): the mean absolute
 # speed (m/s) and yaw-rate (rad/s) errors over its walks' command segments.
 COMMAND_TERMS = ("command_speed_error", "command_turn_error")
+# Where a training push comes from (``push_directions``).
+PUSH_DIRECTIONS = ("any", "sides")
 # The [physics] keys that disturb the 3-D walks (0 each: none).
 DISTURBANCES = ("push_impulse", "mass_range", "friction_range", "stiffness_range",
                 "latency", "slope", "imu_noise")  # fmt: skip
@@ -80,6 +82,12 @@ class PhysicsConfig:
             push on the trunk of impulse uniform in [0, push_impulse] N*s over
             0.1 s, in a uniform horizontal direction.
         push_window: ``[earliest, latest]`` s: when that push begins (uniform).
+        push_directions: where that push comes from: ``"any"`` (the default,
+            a uniform direction) or ``"sides"`` (uniform within 45 degrees of
+            the robot's left or right, each side half the time: the lateral
+            half of the circle, where the check's side pushes are, leaving
+            out the front and back pushes of more than 1 N*s that no gait
+            evolved here survives; docs/results.md, "Gaits that keep walking").
         mass_range: the trunk's mass times a uniform draw in [1 - r, 1 + r].
         friction_range: friction 1.0 times a uniform draw in [1 - r, 1 + r].
         stiffness_range: servo stiffness times a uniform draw in [1 - r, 1 + r].
@@ -145,6 +153,7 @@ class PhysicsConfig:
     feedback_gain_max: float = 2.0
     push_impulse: float = 0.0
     push_window: tuple[float, ...] = (1.0, 6.0)
+    push_directions: str = "any"
     mass_range: float = 0.0
     friction_range: float = 0.0
     stiffness_range: float = 0.0
@@ -249,6 +258,11 @@ class PhysicsConfig:
             raise ConfigError(
                 "physics.push_window must be [earliest, latest] s with "
                 f"0 <= earliest <= latest <= seconds - 0.1, got {list(w)}"
+            )
+        if self.push_directions not in PUSH_DIRECTIONS:
+            raise ConfigError(
+                f"physics.push_directions must be one of {', '.join(PUSH_DIRECTIONS)}, "
+                f"got {self.push_directions!r}"
             )
         if self.disturbed and not self.three_d:
             raise ConfigError(
