@@ -109,7 +109,9 @@ def _population(run_dir: Path):
         return None
     genes, fit = pop.genes, pop.fitness
     if genes.ndim != 2 or genes.shape[-1] != genome.N_GENES:
-        ckpt_dir = run_dir / runfolder.CHECKPOINTS
+        # A sweep member's checkpoint is its sweep's: name the folder read.
+        found = runfolder.sweep_member(run_dir)
+        ckpt_dir = (run_dir if found is None else found[0]) / runfolder.CHECKPOINTS
         raise CheckpointError(f"{ckpt_dir}: unexpected genes shape {genes.shape}")
     return genes, fit
 
